@@ -1,0 +1,29 @@
+PYTHON ?= python
+export MUJOCO_GL ?= egl
+export PYOPENGL_PLATFORM ?= egl
+
+.PHONY: install test lint run bench format
+
+# The pinned CPU build of torch goes first: a bare `torch` requirement would pull a CUDA build.
+install:
+	$(PYTHON) -m pip install -q torch==2.13.0
+	$(PYTHON) -m pip install -q -e ".[tests]"
+
+test: install
+	$(PYTHON) -m ruff check .
+	$(PYTHON) -m pytest -n 2 -q tests
+
+lint:
+	$(PYTHON) -m ruff check .
+
+format:
+	$(PYTHON) -m ruff format .
+	$(PYTHON) -m ruff check --fix .
+
+run: install
+	$(PYTHON) scripts/main_job.py
+
+bench:
+	$(PYTHON) scripts/bench_learner.py
+	$(PYTHON) scripts/bench_buffer.py
+	$(PYTHON) scripts/bench_env.py
