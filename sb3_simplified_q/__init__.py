@@ -1,0 +1,18 @@
+"""sb3-simplified-q: Simplified Q and offline-to-online RL from scarce demonstrations for Stable-Baselines3."""
+
+from sb3_simplified_q.bc import BC
+from sb3_simplified_q.simplified_q import CQL, DR3, SACLN, CrossQCQL, SimplifiedQ
+
+__version__ = "0.1.0"
+
+#: Every algorithm of the package by its short name (the names used by the RL Zoo integration)
+ALGOS = {
+    "simplified_q": SimplifiedQ,
+    "cql": CQL,
+    "dr3": DR3,
+    "sac_ln": SACLN,
+    "crossq_cql": CrossQCQL,
+    "bc": BC,
+}
+
+__all__ = ["ALGOS", "BC", "CQL", "DR3", "SACLN", "CrossQCQL", "SimplifiedQ", "__version__"]

@@ -1,0 +1,112 @@
+"""The offline phase shared by Simplified Q, its baselines and BC: demo loading and ``learn_offline``."""
+
+from __future__ import annotations
+
+import os
+import warnings
+from typing import Any, TypeVar
+
+from stable_baselines3.common import utils
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.type_aliases import MaybeCallback
+from tqdm.auto import tqdm
+
+SelfOffline = TypeVar("SelfOffline", bound="OfflinePhaseMixin")
+
+DemoSource = Any  # a path, a list of paths or a ``DemoDataset``
+
+
+def demo_paths(demos: DemoSource) -> list[str] | None:
+    """The file paths of a demo source (``None`` for an in-memory dataset or no demos)."""
+    if demos is None or hasattr(demos, "episodes"):
+        return None
+    if isinstance(demos, (str, os.PathLike)):
+        return [os.fspath(demos)]
+    return [os.fspath(path) for path in demos]
+
+
+class OfflinePhaseMixin:
+    """
+    Demo loading and the offline phase of an SB3 off-policy algorithm whose replay buffer has a
+    demo store (``DemoReplayBuffer`` / ``DictDemoReplayBuffer``).
+
+    The host class sets ``demo_paths``, ``demo_filter_key``, ``demo_key_map`` and ``_demo_dataset``
+    before ``_setup_model`` and calls ``_add_demos()`` once the replay buffer exists; it implements
+    ``train(gradient_steps, batch_size, offline=...)``.
+    """
+
+    demo_paths: list[str] | None
+    demo_filter_key: str | None
+    demo_key_map: dict[str, str] | None
+    _demo_dataset: Any
+    _offline_steps_done: int
+
+    def _add_demos(self) -> None:
+        """Load the configured demos into the demo store of the replay buffer (validated first: all or nothing)."""
+        from sb3_simplified_q.common.datasets import load_robomimic_hdf5
+
+        if self._demo_dataset is not None:
+            self.replay_buffer.add_demos(self._demo_dataset, key_map=self.demo_key_map, source="<memory>")
+            return
+        if not self.demo_paths:
+            return
+        missing = [path for path in self.demo_paths if not os.path.exists(path)]
+        if missing and (self._offline_steps_done > 0 or self.num_timesteps > 0):
+            # A trained model loaded where its demo files are not: it can still predict and learn online
+            warnings.warn(f"Demo file(s) {missing} not found: the loaded model starts with an empty demo store")
+            return
+        dataset = load_robomimic_hdf5(self.demo_paths, filter_key=self.demo_filter_key)
+        self.replay_buffer.add_demos(dataset, key_map=self.demo_key_map, source=", ".join(self.demo_paths))
+
+    def _sample(self, batch_size: int, offline: bool) -> Any:
+        """Sample a batch: from the demo store only when ``offline`` (plain SB3 buffers have one store)."""
+        if hasattr(self.replay_buffer, "add_demos"):
+            return self.replay_buffer.sample(batch_size, env=self._vec_normalize_env, offline=offline)
+        return self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
+
+    def _configure_offline_logger(self, tb_log_name: str) -> None:
+        if not self._custom_logger:
+            self._logger = utils.configure_logger(self.verbose, self.tensorboard_log, tb_log_name, True)
+
+    def learn_offline(
+        self: SelfOffline,
+        gradient_steps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1000,
+        progress_bar: bool = False,
+        tb_log_name: str | None = None,
+    ) -> SelfOffline:
+        """
+        Train from the demo store only, without touching the env.
+
+        Callbacks see one ``on_step`` call per gradient step (so ``EvalCallback(eval_freq=k)`` evaluates
+        every ``k`` gradient steps); ``self.num_timesteps`` does not move.
+
+        :param gradient_steps: Number of gradient steps
+        :param callback: Callback(s) called after every gradient step (return False to stop)
+        :param log_interval: Dump the logs every ``log_interval`` gradient steps
+        :param progress_bar: Show a progress bar over the gradient steps
+        :param tb_log_name: Name of the tensorboard run (default: the class name)
+        :return: the trained model
+        """
+        if gradient_steps < 0:
+            raise ValueError(f"gradient_steps must be non-negative, got {gradient_steps}")
+        if not hasattr(self.replay_buffer, "demo_size") or self.replay_buffer.demo_size() == 0:
+            raise ValueError("learn_offline() needs demonstrations: pass demos=... or call replay_buffer.add_demos(...)")
+        if getattr(self, "_logger", None) is None:
+            self._configure_offline_logger(tb_log_name or self.__class__.__name__)
+        callback_obj: BaseCallback = self._init_callback(callback, progress_bar=False)
+        callback_obj.on_training_start(locals(), globals())
+        self._current_progress_remaining = 1.0
+        with tqdm(total=gradient_steps, desc="offline", disable=not progress_bar) as pbar:
+            for _ in range(gradient_steps):
+                self.train(gradient_steps=1, batch_size=self.batch_size, offline=True)
+                self._offline_steps_done += 1
+                pbar.update(1)
+                if log_interval > 0 and self._offline_steps_done % log_interval == 0:
+                    self.logger.record("offline/gradient_steps", self._offline_steps_done)
+                    self.logger.dump(step=self._offline_steps_done)
+                if not callback_obj.on_step():
+                    break
+        callback_obj.on_training_end()
+        return self

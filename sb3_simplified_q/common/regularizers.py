@@ -1,0 +1,121 @@
+"""
+The math of Simplified Q's critic regularisers as small pure functions on tensors.
+
+Feature tensors have shape ``(..., batch, dim)``: a leading ensemble dimension (one entry per
+critic) is allowed and every function sums the penalty over it, so that ``penalty(phi)`` of a
+stacked ensemble equals the sum of the per-critic penalties (the critic loss is summed over
+critics).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch as th
+
+NTK_MODES = ("gram", "cross")
+CQL_MODES = ("weighted", "logsumexp")
+
+
+def ntk_penalty(phi_a: th.Tensor, phi_b: th.Tensor, mode: str = "gram") -> th.Tensor:
+    """
+    NTK-inspired decorrelation penalty of Simplified Q on penultimate critic features.
+
+    - ``"gram"`` (the released reference code): ``Z = [phi_a; phi_b]`` of shape ``(2B, d)``,
+      ``G = (Z Z^T)**2`` elementwise with its diagonal set to 0, penalty = mean of ``G`` over all
+      ``(2B)**2`` entries. The usual call is ``phi_a = Phi(s', a'_pi)`` and ``phi_b = Phi(s, a_u)``.
+    - ``"cross"`` (the paper's equation): ``E_{s, s'}[(Phi(s, a_u)^T Phi(s', a'_pi))**2]`` with ``s`` and
+      ``s'`` independent: the mean of ``(phi_a phi_b^T)**2`` over the ``B (B - 1)`` off-diagonal pairs
+      (row ``i`` of both comes from the same transition, so the diagonal pairs are not independent).
+
+    :param phi_a: Features of shape ``(..., B, d)``
+    :param phi_b: Features of shape ``(..., B, d)``
+    :param mode: ``"gram"`` or ``"cross"``
+    :return: Scalar penalty (summed over leading ensemble dimensions)
+    """
+    if mode not in NTK_MODES:
+        raise ValueError(f"Unknown ntk_mode {mode!r}, expected one of {NTK_MODES}")
+    if phi_a.shape != phi_b.shape:
+        raise ValueError(f"phi_a and phi_b must have the same shape, got {tuple(phi_a.shape)} and {tuple(phi_b.shape)}")
+    if mode == "gram":
+        z = th.cat([phi_a, phi_b], dim=-2)
+        gram = (z @ z.transpose(-1, -2)) ** 2
+        gram = gram * (1.0 - th.eye(gram.shape[-1], dtype=gram.dtype, device=gram.device))
+        return (gram.mean(dim=(-1, -2))).sum()
+    batch = phi_a.shape[-2]
+    if batch < 2:
+        raise ValueError("ntk_penalty(mode='cross') needs a batch of at least 2 transitions")
+    cross = (phi_a @ phi_b.transpose(-1, -2)) ** 2
+    off_diagonal = 1.0 - th.eye(batch, dtype=cross.dtype, device=cross.device)
+    return ((cross * off_diagonal).sum(dim=(-1, -2)) / (batch * (batch - 1))).sum()
+
+
+def dr3_penalty(phi: th.Tensor, phi_next: th.Tensor) -> th.Tensor:
+    """
+    DR3's implicit-regularisation term (Kumar et al., 2021): the batch mean of the unsquared dot
+    products of consecutive features ``Phi(s, a)^T Phi(s', a')``.
+
+    :param phi: Features of ``(s, a)``, shape ``(..., B, d)``
+    :param phi_next: Features of ``(s', a')``, shape ``(..., B, d)``
+    :return: Scalar penalty (summed over leading ensemble dimensions)
+    """
+    if phi.shape != phi_next.shape:
+        raise ValueError(f"phi and phi_next must have the same shape, got {tuple(phi.shape)} and {tuple(phi_next.shape)}")
+    return ((phi * phi_next).sum(dim=-1).mean(dim=-1)).sum()
+
+
+def uniform_log_density(action_dim: int) -> float:
+    """Log density of the uniform distribution on ``[-1, 1]^action_dim``."""
+    return -action_dim * math.log(2.0)
+
+
+def cql_penalty(
+    q_sampled: th.Tensor,
+    sampled_actions: th.Tensor,
+    q_data: th.Tensor,
+    data_actions: th.Tensor,
+    mode: str = "weighted",
+    log_density: float | th.Tensor = 0.0,
+) -> th.Tensor:
+    """
+    Conservative Q-learning penalty with actions ``a'`` sampled from a proposal ``mu`` (uniform in
+    Simplified Q), without the coefficient alpha.
+
+    - ``"weighted"`` (Simplified Q's appendix): ``mean[(1 - exp(-||a - a'||**2)) * Q(s, a')]``. It pushes
+      down out-of-distribution actions in proportion to their distance from the data action and does
+      not push in-distribution Q-values up.
+    - ``"logsumexp"`` (CQL(H)): ``mean[log (1/K) sum_k exp(Q(s, a'_k) - log mu(a'_k)) - Q(s, a)]``, the
+      importance-sampled estimate of ``log integral exp Q(s, a) da`` minus the data Q-value.
+
+    :param q_sampled: Q-values of the sampled actions, shape ``(..., K, B)``
+    :param sampled_actions: The sampled actions, shape ``(K, B, action_dim)``
+    :param q_data: Q-values of the data actions, shape ``(..., B)``
+    :param data_actions: The data actions, shape ``(B, action_dim)``
+    :param mode: ``"weighted"`` or ``"logsumexp"``
+    :param log_density: ``log mu(a')`` of the sampled actions (a scalar for the uniform proposal, or
+        a tensor broadcastable to ``(K, B)``); only used by ``"logsumexp"``
+    :return: Scalar penalty (summed over leading ensemble dimensions)
+    """
+    if mode not in CQL_MODES:
+        raise ValueError(f"Unknown cql_mode {mode!r}, expected one of {CQL_MODES}")
+    if mode == "weighted":
+        weights = 1.0 - th.exp(-((data_actions.unsqueeze(0) - sampled_actions) ** 2).sum(dim=-1))
+        return ((weights * q_sampled).mean(dim=(-1, -2))).sum()
+    n_samples = q_sampled.shape[-2]
+    log_integral = th.logsumexp(q_sampled - log_density, dim=-2) - math.log(n_samples)
+    return ((log_integral - q_data).mean(dim=-1)).sum()
+
+
+def feature_dot_abs_mean(phi_a: th.Tensor, phi_b: th.Tensor) -> th.Tensor:
+    """
+    Diagnostic: mean absolute dot product ``|Phi(s_i, a_i)^T Phi(s'_j, a'_j)|`` over all pairs ``i != j``,
+    averaged over leading ensemble dimensions.
+
+    :param phi_a: Features of shape ``(..., B, d)``
+    :param phi_b: Features of shape ``(..., B, d)``
+    :return: Scalar statistic
+    """
+    batch = phi_a.shape[-2]
+    dots = (phi_a @ phi_b.transpose(-1, -2)).abs()
+    off_diagonal = 1.0 - th.eye(batch, dtype=dots.dtype, device=dots.device)
+    return ((dots * off_diagonal).sum(dim=(-1, -2)) / max(batch * (batch - 1), 1)).mean()

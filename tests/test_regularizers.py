@@ -1,0 +1,118 @@
+import math
+
+import pytest
+import torch as th
+
+from sb3_simplified_q.common.regularizers import (
+    cql_penalty,
+    dr3_penalty,
+    feature_dot_abs_mean,
+    ntk_penalty,
+    uniform_log_density,
+)
+
+PHI_A = th.tensor([[1.0, 0.0], [0.0, 1.0]])
+PHI_B = th.tensor([[1.0, 1.0], [0.0, 2.0]])
+
+
+def test_ntk_gram_by_hand():
+    # Z = [[1,0],[0,1],[1,1],[0,2]]; (Z Z^T)^2 off the diagonal sums to 20, over 16 entries
+    assert ntk_penalty(PHI_A, PHI_B, mode="gram").item() == pytest.approx(20 / 16)
+
+
+def test_ntk_gram_ignores_the_diagonal():
+    # Scaling one row changes only its own squared norm on the diagonal if it is orthogonal to all others
+    phi_a = th.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    phi_b = th.tensor([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    base = ntk_penalty(phi_a, phi_b, mode="gram")
+    phi_b_scaled = th.tensor([[0.0, 1.0, 0.0], [0.0, 0.0, 10.0]])
+    assert ntk_penalty(phi_a, phi_b_scaled, mode="gram").item() == pytest.approx(base.item())
+    # only the pair (a1, b0) overlaps: two symmetric entries of value 1 over 16
+    assert base.item() == pytest.approx(2 / 16)
+
+
+def test_ntk_cross_by_hand():
+    # phi_a phi_b^T = [[1, 0], [1, 2]]: squared off-diagonal entries 0 and 1 over 2 pairs
+    assert ntk_penalty(PHI_A, PHI_B, mode="cross").item() == pytest.approx(0.5)
+
+
+def test_ntk_brute_force_random():
+    gen = th.Generator().manual_seed(0)
+    phi_a, phi_b = th.randn(5, 3, generator=gen), th.randn(5, 3, generator=gen)
+    z = th.cat([phi_a, phi_b])
+    gram = sum(float(z[i] @ z[j]) ** 2 for i in range(10) for j in range(10) if i != j) / 100
+    cross = sum(float(phi_a[i] @ phi_b[j]) ** 2 for i in range(5) for j in range(5) if i != j) / 20
+    assert ntk_penalty(phi_a, phi_b, "gram").item() == pytest.approx(gram, rel=1e-5)
+    assert ntk_penalty(phi_a, phi_b, "cross").item() == pytest.approx(cross, rel=1e-5)
+
+
+@pytest.mark.parametrize("mode", ["gram", "cross"])
+def test_ntk_ensemble_is_sum_of_members_and_gradients_reach_features(mode):
+    phi_a = th.randn(2, 4, 3, requires_grad=True)
+    phi_b = th.randn(2, 4, 3, requires_grad=True)
+    total = ntk_penalty(phi_a, phi_b, mode)
+    members = sum(ntk_penalty(phi_a[i], phi_b[i], mode) for i in range(2))
+    assert total.item() == pytest.approx(members.item(), rel=1e-5)
+    total.backward()
+    assert phi_a.grad is not None and phi_a.grad.abs().sum() > 0
+    assert phi_b.grad is not None and phi_b.grad.abs().sum() > 0
+
+
+def test_ntk_bad_input():
+    with pytest.raises(ValueError, match="ntk_mode"):
+        ntk_penalty(PHI_A, PHI_B, mode="nope")
+    with pytest.raises(ValueError, match="same shape"):
+        ntk_penalty(PHI_A, PHI_B[:1])
+    with pytest.raises(ValueError, match="at least 2"):
+        ntk_penalty(PHI_A[:1], PHI_B[:1], mode="cross")
+
+
+def test_dr3_by_hand():
+    # consecutive dot products 1 and 2, unsquared, batch mean
+    assert dr3_penalty(PHI_A, PHI_B).item() == pytest.approx(1.5)
+    # unsquared: it can be negative (the paper's point against DR3)
+    assert dr3_penalty(PHI_A, -PHI_B).item() == pytest.approx(-1.5)
+    phi = PHI_A.clone().requires_grad_(True)
+    dr3_penalty(phi, PHI_B).backward()
+    assert th.allclose(phi.grad, PHI_B / 2)
+
+
+def test_cql_weighted_by_hand():
+    q_sampled = th.tensor([[2.0, -1.0]])  # K=1, B=2
+    sampled = th.tensor([[[0.0, 0.0], [1.0, 1.0]]])
+    data_actions = th.tensor([[0.0, 0.0], [0.0, 1.0]])
+    q_data = th.tensor([5.0, 5.0])
+    # weights 1 - exp(-0) = 0 and 1 - exp(-1); q_data does not enter the weighted form
+    expected = (0.0 * 2.0 + (1 - math.exp(-1)) * -1.0) / 2
+    value = cql_penalty(q_sampled, sampled, q_data, data_actions, mode="weighted")
+    assert value.item() == pytest.approx(expected)
+
+
+def test_cql_logsumexp_by_hand():
+    q_sampled = th.tensor([[1.0], [3.0]])  # K=2, B=1
+    sampled = th.zeros(2, 1, 2)
+    q_data = th.tensor([0.5])
+    log_density = uniform_log_density(2)
+    assert log_density == pytest.approx(-math.log(4))
+    expected = math.log(4) + math.log((math.exp(1) + math.exp(3)) / 2) - 0.5
+    value = cql_penalty(q_sampled, sampled, q_data, th.zeros(1, 2), mode="logsumexp", log_density=log_density)
+    assert value.item() == pytest.approx(expected)
+
+
+def test_cql_ensemble_and_gradients():
+    q_sampled = th.randn(2, 3, 4, requires_grad=True)  # 2 critics, K=3, B=4
+    q_data = th.randn(2, 4, requires_grad=True)
+    sampled, data_actions = th.rand(3, 4, 2) * 2 - 1, th.rand(4, 2) * 2 - 1
+    for mode in ("weighted", "logsumexp"):
+        total = cql_penalty(q_sampled, sampled, q_data, data_actions, mode=mode)
+        members = sum(cql_penalty(q_sampled[i], sampled, q_data[i], data_actions, mode=mode) for i in range(2))
+        assert total.item() == pytest.approx(members.item(), rel=1e-5)
+    cql_penalty(q_sampled, sampled, q_data, data_actions, mode="logsumexp").backward()
+    assert q_sampled.grad.abs().sum() > 0 and q_data.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="cql_mode"):
+        cql_penalty(q_sampled, sampled, q_data, data_actions, mode="nope")
+
+
+def test_feature_dot_abs_mean_by_hand():
+    # |phi_a phi_b^T| = [[1, 0], [1, 2]]: off-diagonal mean (0 + 1) / 2
+    assert feature_dot_abs_mean(PHI_A, PHI_B).item() == pytest.approx(0.5)
