@@ -1,0 +1,383 @@
+import pickle
+
+import numpy as np
+import pytest
+from gymnasium import spaces
+from stable_baselines3 import SAC
+from stable_baselines3.common.envs import SimpleMultiObsEnv
+from stable_baselines3.common.utils import set_random_seed
+
+from sb3_simplified_q.common.augment import random_shift
+from sb3_simplified_q.common.buffers import DemoReplayBuffer, DictDemoReplayBuffer
+from sb3_simplified_q.common.datasets import DemoDataError, DemoDataset, Episode
+
+IMG_SHAPE = (3, 8, 8)
+ACTION_SPACE = spaces.Box(-2.0, 2.0, (2,), np.float32)
+
+
+def make_space(dict_obs: bool) -> spaces.Space:
+    vec = spaces.Box(-np.inf, np.inf, (2,), np.float32)
+    if not dict_obs:
+        return vec
+    return spaces.Dict({"img": spaces.Box(0, 255, IMG_SHAPE, np.uint8), "vec": vec})
+
+
+def make_obs(ids: np.ndarray, dict_obs: bool, source: float = 0.0):
+    """Observations whose ``vec[0]`` is a unique id, ``vec[1]`` the source (0 online, 1 demo) and image = id % 256."""
+    ids = np.asarray(ids, dtype=np.float32)
+    vec = np.stack([ids, np.full_like(ids, source)], axis=-1)
+    if not dict_obs:
+        return vec
+    img = (ids.astype(np.int64) % 256).astype(np.uint8)[..., None, None, None] * np.ones(IMG_SHAPE, np.uint8)
+    return {"img": img, "vec": vec}
+
+
+def obs_ids(obs) -> np.ndarray:
+    vec = obs["vec"] if isinstance(obs, dict) else obs
+    return vec[:, 0].cpu().numpy().astype(np.int64)
+
+
+class Recorder:
+    """Feeds random episodes (terminations, timeouts, resets without done) to a buffer and remembers every transition."""
+
+    def __init__(self, buffer, n_envs: int, dict_obs: bool, rng: np.random.Generator, success_prob: float = 0.0):
+        self.buffer, self.n_envs, self.dict_obs, self.rng, self.success_prob = buffer, n_envs, dict_obs, rng, success_prob
+        self.next_id = 1
+        self.current = self._new_ids(n_envs)
+        self.transitions = {}  # obs id -> (reward, terminated, episode_end, next id, env)
+        self.newest = {}  # env -> id of its newest transition
+        self.episodes = [[] for _ in range(n_envs)]
+        self.successful = []  # ids of the transitions of successful episodes
+
+    def _new_ids(self, n: int) -> np.ndarray:
+        ids = np.arange(self.next_id, self.next_id + n)
+        self.next_id += n
+        return ids
+
+    def step(self) -> None:
+        rewards = self.rng.normal(size=self.n_envs).astype(np.float32)
+        terminated = self.rng.random(self.n_envs) < 0.08
+        timeout = ~terminated & (self.rng.random(self.n_envs) < 0.08)
+        dones = terminated | timeout
+        next_ids = self._new_ids(self.n_envs)
+        infos = []
+        for env in range(self.n_envs):
+            info = {"TimeLimit.truncated": bool(timeout[env])}
+            if dones[env] and self.rng.random() < self.success_prob:
+                info["is_success"] = True
+            infos.append(info)
+        actions = self.rng.uniform(-1, 1, size=(self.n_envs, 2)).astype(np.float32)
+        self.buffer.add(
+            make_obs(self.current, self.dict_obs), make_obs(next_ids, self.dict_obs), actions, rewards, dones, infos
+        )
+        for env in range(self.n_envs):
+            obs_id = int(self.current[env])
+            self.transitions[obs_id] = (float(rewards[env]), bool(terminated[env]), bool(dones[env]), int(next_ids[env]), env)
+            self.newest[env] = obs_id
+            self.episodes[env].append(obs_id)
+            if dones[env]:
+                if infos[env].get("is_success"):
+                    self.successful.extend(self.episodes[env])
+                self.episodes[env] = []
+        # after an episode end the env restarts from a new observation (the final one is never an obs)
+        self.current = np.where(dones, self._new_ids(self.n_envs), next_ids)
+        # sometimes an env restarts without done (e.g. a new learn() call): the buffer must cut the episode there
+        restart = ~dones & (self.rng.random(self.n_envs) < 0.02)
+        for env in np.flatnonzero(restart):
+            previous = self.newest[env]
+            reward, term, _, next_id, _ = self.transitions[previous]
+            self.transitions[previous] = (reward, term, True, next_id, env)
+            self.episodes[env] = []
+            self.current[env] = self._new_ids(1)[0]
+
+
+def brute_force(transitions: dict, newest: set, obs_id: int, n_steps: int, gamma: float):
+    """Reference n-step return by a loop: (return, done, discount, next id)."""
+    ret, k, current = 0.0, 0, obs_id
+    while True:
+        reward, terminated, end, next_id, _ = transitions[current]
+        ret += gamma**k * reward
+        k += 1
+        if terminated or end or k == n_steps or current in newest:
+            return ret, float(terminated), gamma**k, next_id
+        current = next_id
+
+
+def check_batch(batch, transitions: dict, newest: set, n_steps: int, gamma: float, dict_obs: bool) -> None:
+    ids, next_ids = obs_ids(batch.observations), obs_ids(batch.next_observations)
+    for i, obs_id in enumerate(ids):
+        ret, done, discount, next_id = brute_force(transitions, newest, int(obs_id), n_steps, gamma)
+        assert batch.rewards[i, 0].item() == pytest.approx(ret, abs=1e-4)
+        assert batch.dones[i, 0].item() == done
+        assert batch.discounts[i, 0].item() == pytest.approx(discount, rel=1e-5)
+        assert next_ids[i] == next_id
+    if dict_obs:
+        for obs, expected in ((batch.observations, ids), (batch.next_observations, next_ids)):
+            assert obs["img"].dtype.is_floating_point is False
+            np.testing.assert_array_equal(obs["img"][:, 0, 0, 0].numpy(), expected % 256)
+
+
+def make_buffer(dict_obs: bool, buffer_size: int, n_envs: int = 1, **kwargs):
+    cls = DictDemoReplayBuffer if dict_obs else DemoReplayBuffer
+    return cls(buffer_size, make_space(dict_obs), ACTION_SPACE, device="cpu", n_envs=n_envs, **kwargs)
+
+
+@pytest.mark.parametrize("dict_obs", [False, True])
+@pytest.mark.parametrize("n_envs", [1, 2])
+@pytest.mark.parametrize("n_steps, gamma", [(1, 0.99), (3, 0.9), (5, 0.5)])
+def test_online_n_step_matches_brute_force(dict_obs, n_envs, n_steps, gamma):
+    rng = np.random.default_rng(n_steps * 10 + n_envs)
+    np.random.seed(0)
+    # 600 steps per env in 200 slots per env: the ring wraps three times
+    buffer = make_buffer(dict_obs, 200 * n_envs, n_envs=n_envs, n_steps=n_steps, gamma=gamma, demo_ratio=0.0)
+    recorder = Recorder(buffer, n_envs, dict_obs, rng)
+    for step in range(600):
+        recorder.step()
+        if step in (5, 150, 599):  # sample before the first episode ends, then across the wraps
+            batch = buffer.sample(256)
+            check_batch(batch, recorder.transitions, set(recorder.newest.values()), n_steps, gamma, dict_obs)
+            # only transitions still in the ring (the newest 200 steps of each env) are sampled
+            oldest = recorder.next_id - 2 * n_envs * 200 * 1.2
+            assert obs_ids(batch.observations).min() > oldest
+
+
+def make_demo_dataset(rng: np.random.Generator, n_episodes: int, dict_obs: bool, first_id: int = 10**6) -> tuple:
+    episodes, transitions, next_id = [], {}, first_id
+    for _ in range(n_episodes):
+        length = int(rng.integers(1, 12))
+        ids = np.arange(next_id, next_id + length + 1)
+        next_id += length + 1
+        dones = np.zeros(length, dtype=bool)
+        dones[-1] = rng.random() < 0.5  # else truncated
+        dones[: length - 1] |= rng.random(length - 1) < 0.1  # robomimic may mark dones inside an episode
+        rewards = rng.normal(size=length).astype(np.float32)
+        obs, next_obs = make_obs(ids[:-1], dict_obs, 1.0), make_obs(ids[1:], dict_obs, 1.0)
+        to_dict = (lambda o: o) if dict_obs else (lambda o: {"obs": o})
+        episodes.append(
+            Episode(
+                observations=to_dict(obs),
+                next_observations=to_dict(next_obs),
+                actions=rng.uniform(-2, 2, size=(length, 2)).astype(np.float32),
+                rewards=rewards,
+                dones=dones,
+                success=True,
+            )
+        )
+        for t in range(length):
+            transitions[int(ids[t])] = (float(rewards[t]), bool(dones[t]), t == length - 1, int(ids[t + 1]), 0)
+    return DemoDataset(episodes=episodes), transitions
+
+
+@pytest.mark.parametrize("dict_obs", [False, True])
+@pytest.mark.parametrize("n_steps, gamma", [(2, 0.99), (4, 0.8)])
+def test_demo_n_step_and_action_scaling(dict_obs, n_steps, gamma):
+    rng = np.random.default_rng(1)
+    dataset, transitions = make_demo_dataset(rng, 30, dict_obs)
+    buffer = make_buffer(dict_obs, 100, n_steps=n_steps, gamma=gamma, demo_buffer_size=1000)
+    assert buffer.add_demos(dataset) == len(dataset) == buffer.demo_size()
+    batch = buffer.sample(256, offline=True)
+    check_batch(batch, transitions, set(), n_steps, gamma, dict_obs)
+    assert np.all(obs_ids(batch.observations) >= 10**6)
+    # actions are scaled from [-2, 2] to [-1, 1]
+    by_id = {}
+    for episode in dataset.episodes:
+        vec = episode.observations["vec" if dict_obs else "obs"]
+        by_id.update({int(i): a / 2.0 for i, a in zip(vec[:, 0], episode.actions)})
+    for obs_id, action in zip(obs_ids(batch.observations), batch.actions.numpy()):
+        np.testing.assert_allclose(action, by_id[obs_id], atol=1e-6)
+
+
+def test_demo_store_wraps_when_full():
+    rng = np.random.default_rng(2)
+    dataset, transitions = make_demo_dataset(rng, 40, dict_obs=True)
+    buffer = make_buffer(True, 100, demo_buffer_size=60, n_steps=3, gamma=0.9)
+    buffer.add_demos(dataset)
+    assert buffer.demo_size() < 60 < len(dataset)
+    batch = buffer.sample(512, offline=True)
+    check_batch(batch, transitions, set(), 3, 0.9, True)
+    # the oldest demos are gone, the newest are kept
+    assert obs_ids(batch.observations).max() == max(transitions)
+
+
+@pytest.mark.parametrize("demo_ratio", [0.0, 0.3, 0.5, 1.0])
+def test_symmetric_sampling_ratio(demo_ratio):
+    rng = np.random.default_rng(3)
+    np.random.seed(3)
+    buffer = make_buffer(True, 500, demo_ratio=demo_ratio)
+    with pytest.raises(ValueError, match="empty"):
+        buffer.sample(4)
+    buffer.add_demos(make_demo_dataset(rng, 20, True)[0])
+    # only demos so far: everything comes from them, whatever the ratio
+    assert np.all(buffer.sample(64).observations["vec"][:, 1].numpy() == 1.0)
+    recorder = Recorder(buffer, 1, True, rng)
+    for _ in range(300):
+        recorder.step()
+    batch_size, n_batches = 256, 50
+    counts = np.array([buffer.sample(batch_size).observations["vec"][:, 1].sum().item() for _ in range(n_batches)])
+    expected = batch_size * demo_ratio
+    # every batch has floor or ceil of the expected count, and the mean is within binomial bounds
+    assert np.all((counts >= np.floor(expected)) & (counts <= np.ceil(expected)))
+    sigma = np.sqrt(batch_size * n_batches * demo_ratio * (1 - demo_ratio))
+    assert abs(counts.sum() - expected * n_batches) <= 4 * sigma + 1e-9
+    # offline batches come from the demo store only
+    assert np.all(buffer.sample(128, offline=True).observations["vec"][:, 1].numpy() == 1.0)
+
+
+def test_only_online_when_demo_store_empty():
+    rng = np.random.default_rng(4)
+    buffer = make_buffer(True, 500, demo_ratio=0.5)
+    recorder = Recorder(buffer, 1, True, rng)
+    for _ in range(50):
+        recorder.step()
+    assert np.all(buffer.sample(64).observations["vec"][:, 1].numpy() == 0.0)
+    with pytest.raises(ValueError, match="demo store is empty"):
+        buffer.sample(4, offline=True)
+
+
+@pytest.mark.parametrize("self_imitation", [True, False])
+def test_self_imitation_only_on_success(self_imitation):
+    rng = np.random.default_rng(5)
+    buffer = make_buffer(True, 2000, n_envs=2, self_imitation=self_imitation, n_steps=3, gamma=0.9)
+    recorder = Recorder(buffer, 2, True, rng, success_prob=0.3)
+    for _ in range(400):
+        recorder.step()
+    successful = set(recorder.successful)
+    assert 0 < len(successful) < len(recorder.transitions)
+    if not self_imitation:
+        assert buffer.demo_size() == buffer.n_self_imitated == 0
+        return
+    assert buffer.demo_size() == len(successful)
+    batch = buffer.sample(512, offline=True)
+    sampled = set(obs_ids(batch.observations).tolist())
+    assert sampled <= successful
+    check_batch(batch, recorder.transitions, set(), 3, 0.9, True)
+
+
+def test_pickle_round_trip_keeps_both_stores(tmp_path):
+    rng = np.random.default_rng(6)
+    buffer = make_buffer(True, 300, n_envs=2, n_steps=3, gamma=0.9)
+    dataset, demo_transitions = make_demo_dataset(rng, 10, True)
+    buffer.add_demos(dataset)
+    recorder = Recorder(buffer, 2, True, rng, success_prob=0.5)
+    for _ in range(100):
+        recorder.step()
+    assert buffer.n_self_imitated > 0
+    loaded = pickle.loads(pickle.dumps(buffer))
+    assert (loaded.demo_size(), loaded.online_size(), loaded.n_self_imitated) == (
+        buffer.demo_size(),
+        buffer.online_size(),
+        buffer.n_self_imitated,
+    )
+    for offline in (False, True):
+        set_random_seed(7)
+        expected = buffer.sample(64, offline=offline)
+        set_random_seed(7)
+        found = loaded.sample(64, offline=offline)
+        for name in ("actions", "rewards", "dones", "discounts"):
+            np.testing.assert_array_equal(getattr(found, name).numpy(), getattr(expected, name).numpy())
+        np.testing.assert_array_equal(found.next_observations["img"].numpy(), expected.next_observations["img"].numpy())
+    # the running episodes continue after loading
+    recorder.buffer = loaded
+    for _ in range(100):
+        recorder.step()
+    transitions = {**recorder.transitions, **demo_transitions}
+    check_batch(loaded.sample(256), transitions, set(recorder.newest.values()), 3, 0.9, True)
+
+
+def test_memory_per_transition():
+    obs_space = spaces.Dict({"img": spaces.Box(0, 255, (64, 64, 3), np.uint8)})
+    buffer = DictDemoReplayBuffer(2000, obs_space, ACTION_SPACE, device="cpu")
+    img = np.zeros((1, 64, 64, 3), np.uint8)
+    for t in range(3000):  # episodes of 50 steps
+        buffer.add(
+            {"img": img + t % 7}, {"img": img + (t + 1) % 7}, np.zeros((1, 2)), np.zeros(1), np.array([t % 50 == 49]), [{}]
+        )
+    obs_bytes = 64 * 64 * 3
+    assert buffer.online_size() > 1900
+    assert buffer.nbytes / buffer.online_size() <= 1.1 * obs_bytes
+
+
+@pytest.mark.parametrize("channels_first", [True, False])
+@pytest.mark.parametrize("dtype", [np.uint8, np.float32])
+def test_random_shift(channels_first, dtype):
+    np.random.seed(8)
+    size = 16
+    rows, cols = np.meshgrid(np.arange(size), np.arange(size), indexing="ij")
+    image = np.stack([rows, cols, np.zeros_like(rows)]).astype(dtype)
+    batch = np.repeat(image[None], 500, axis=0)
+    if not channels_first:
+        batch = batch.transpose(0, 2, 3, 1).copy()
+    shifted = random_shift(batch, pad=4, channels_first=channels_first)
+    assert shifted.shape == batch.shape and shifted.dtype == batch.dtype
+    if not channels_first:
+        shifted = shifted.transpose(0, 3, 1, 2)
+    for b in range(len(shifted)):
+        sy, sx = shifted[b, 0, size // 2, 0] - size // 2, shifted[b, 1, 0, size // 2] - size // 2
+        assert -4 <= sy <= 4 and -4 <= sx <= 4
+        # one shift for the whole image, with the edges replicated
+        np.testing.assert_array_equal(shifted[b, 0], np.clip(rows + sy, 0, size - 1))
+        np.testing.assert_array_equal(shifted[b, 1], np.clip(cols + sx, 0, size - 1))
+    shifts = shifted[:, 0, size // 2, 0].astype(int) - size // 2
+    assert set(shifts.tolist()) == set(range(-4, 5))
+
+
+def test_augmentation_at_sample_time():
+    rng = np.random.default_rng(9)
+    np.random.seed(9)
+    space = spaces.Dict({"img": spaces.Box(0, 255, (3, 16, 16), np.uint8), "vec": spaces.Box(-1, 1, (2,), np.float32)})
+    ramp = np.broadcast_to(np.arange(16, dtype=np.uint8) * 10, (3, 16, 16))
+    buffer = DictDemoReplayBuffer(100, space, ACTION_SPACE, device="cpu", augment_offline=True, augment_online=False)
+    episode = Episode(
+        observations={"img": np.repeat(ramp[None], 5, 0), "vec": rng.uniform(-1, 1, (5, 2)).astype(np.float32)},
+        next_observations={"img": np.repeat(ramp[None], 5, 0), "vec": np.zeros((5, 2), np.float32)},
+        actions=np.zeros((5, 2), np.float32),
+        rewards=np.zeros(5, np.float32),
+        dones=np.zeros(5, bool),
+    )
+    episode.next_observations["vec"][:-1] = episode.observations["vec"][1:]
+    buffer.add_demos(DemoDataset(episodes=[episode]))
+    offline = buffer.sample(256, offline=True).observations["img"].numpy()
+    online = buffer.sample(256, offline=False).observations["img"].numpy()
+    assert offline.dtype == np.uint8 and offline.shape == (256, 3, 16, 16)
+    assert np.all(online == ramp)
+    assert not np.all(offline == ramp)
+    # every augmented image is the ramp shifted by at most 4 columns
+    shifts = offline[:, 0, 0, 8].astype(int) // 10 - 8
+    assert np.all(np.abs(shifts) <= 4) and len(set(shifts.tolist())) > 5
+
+
+def test_add_demos_validates_everything_first():
+    rng = np.random.default_rng(10)
+    dataset, _ = make_demo_dataset(rng, 5, True)
+    dataset.episodes[3].actions[0, 0] = 5.0  # outside [-2, 2]
+    buffer = make_buffer(True, 100)
+    with pytest.raises(DemoDataError, match="outside the action space"):
+        buffer.add_demos(dataset, source="demos.hdf5")
+    assert buffer.demo_size() == 0
+
+
+def test_inside_sac():
+    env = SimpleMultiObsEnv(random_start=False, discrete_actions=False)
+    model = SAC(
+        "MultiInputPolicy",
+        env,
+        replay_buffer_class=DictDemoReplayBuffer,
+        replay_buffer_kwargs={"n_steps": 3, "demo_ratio": 0.5},
+        learning_starts=5,  # shorter than an episode: transitions are sampled before their episode ends
+        buffer_size=1000,
+        batch_size=16,
+        gradient_steps=1,
+        train_freq=1,
+        policy_kwargs={"net_arch": [16], "features_extractor_kwargs": {"cnn_output_dim": 8}},
+        seed=0,
+    )
+    # a constant demo episode (next obs = obs) in the env's spaces
+    obs = {key: np.repeat(space.sample()[None], 4, 0) for key, space in env.observation_space.spaces.items()}
+    actions = np.zeros((4, *env.action_space.shape), np.float32)
+    episode = Episode(obs, obs, actions, rewards=np.ones(4, np.float32), dones=np.zeros(4, bool))
+    dataset = DemoDataset(episodes=[episode])
+    model.replay_buffer.add_demos(dataset)
+    model.learn(200)
+    assert model.replay_buffer.online_size() == 200
+    assert model.replay_buffer.demo_size() == 4
+    assert model._n_updates == 200 - 5
