@@ -53,6 +53,7 @@ class BC(OfflinePhaseMixin, OffPolicyAlgorithm):
         "MultiInputPolicy": MultiInputBCPolicy,
     }
     policy: BCPolicy
+    offline_from_online_store: ClassVar[bool] = True
 
     def __init__(
         self,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 import warnings
-from typing import Any, TypeVar
+from typing import Any, ClassVar, TypeVar
 
 from stable_baselines3.common import utils
 from stable_baselines3.common.callbacks import BaseCallback
@@ -35,6 +35,8 @@ class OfflinePhaseMixin:
     ``train(gradient_steps, batch_size, offline=...)``.
     """
 
+    #: Whether the offline phase may fall back on the online store when there are no demos (BC)
+    offline_from_online_store: ClassVar[bool] = False
     demo_paths: list[str] | None
     demo_filter_key: str | None
     demo_key_map: dict[str, str] | None
@@ -91,7 +93,11 @@ class OfflinePhaseMixin:
         """
         if gradient_steps < 0:
             raise ValueError(f"gradient_steps must be non-negative, got {gradient_steps}")
-        if not hasattr(self.replay_buffer, "demo_size") or self.replay_buffer.demo_size() == 0:
+        buffer = self.replay_buffer
+        available = buffer.demo_size() if hasattr(buffer, "demo_size") else 0
+        if self.offline_from_online_store:
+            available += buffer.online_size() if hasattr(buffer, "online_size") else buffer.size()
+        if available == 0:
             raise ValueError("learn_offline() needs demonstrations: pass demos=... or call replay_buffer.add_demos(...)")
         if getattr(self, "_logger", None) is None:
             self._configure_offline_logger(tb_log_name or self.__class__.__name__)

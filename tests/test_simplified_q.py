@@ -1,0 +1,265 @@
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback, EvalCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.envs import FakeImageEnv, IdentityEnv, SimpleMultiObsEnv
+from stable_baselines3.common.evaluation import evaluate_policy
+
+from sb3_simplified_q import ALGOS, BC, CQL, SimplifiedQ
+from sb3_simplified_q.common.buffers import DemoReplayBuffer, DictDemoReplayBuffer
+from tests.conftest import DictImageEnv
+
+RL_ALGOS = {name: cls for name, cls in ALGOS.items() if name != "bc"}
+SMALL = dict(batch_size=16, train_freq=1, gradient_steps=1, learning_starts=10, policy_kwargs=dict(net_arch=[16, 16]))
+
+
+def fill_online(model, n_steps: int = 64) -> None:
+    """Collect random transitions so that BC (which never steps the env) has something to clone."""
+    env = model.get_env()
+    obs = env.reset()
+    for _ in range(n_steps):
+        action = np.array([env.action_space.sample() for _ in range(env.num_envs)])
+        next_obs, reward, done, infos = env.step(action)
+        model.replay_buffer.add(obs, next_obs, model.policy.scale_action(action), reward, done, infos)
+        obs = next_obs
+
+
+def run_smoke(cls, policy, env, **kwargs):
+    small = {k: v for k, v in SMALL.items() if k in ("batch_size", "policy_kwargs")} if cls is BC else SMALL
+    model = cls(policy, env, seed=0, **{**small, **kwargs})
+    if cls is BC:
+        fill_online(model)
+        model.learn(20)
+        assert model._n_updates == 20
+    else:
+        model.learn(60)
+        assert model._n_updates > 0
+        assert model.num_timesteps >= 60
+    return model
+
+
+@pytest.mark.parametrize("name", list(ALGOS))
+def test_smoke_pendulum(name):
+    model = run_smoke(ALGOS[name], "MlpPolicy", "Pendulum-v1")
+    assert model.policy.actor is not None
+
+
+@pytest.mark.parametrize("name", list(ALGOS))
+def test_smoke_simple_multi_obs(name):
+    run_smoke(ALGOS[name], "MultiInputPolicy", SimpleMultiObsEnv(discrete_actions=False))
+
+
+@pytest.mark.parametrize("name", list(ALGOS))
+def test_smoke_dict_image(name):
+    model = run_smoke(ALGOS[name], "MultiInputPolicy", DictImageEnv())
+    assert isinstance(model.replay_buffer, DictDemoReplayBuffer)
+
+
+@pytest.mark.parametrize("name", ["simplified_q", "crossq_cql", "bc"])
+def test_smoke_cnn(name):
+    env = FakeImageEnv(screen_height=40, screen_width=40, n_channels=3, discrete=False, action_dim=2)
+    model = run_smoke(ALGOS[name], "CnnPolicy", env, buffer_size=500)
+    assert isinstance(model.replay_buffer, DemoReplayBuffer)
+
+
+@pytest.mark.parametrize("name", list(RL_ALGOS))
+def test_smoke_two_vec_envs(name):
+    model = run_smoke(RL_ALGOS[name], "MlpPolicy", make_vec_env("Pendulum-v1", n_envs=2, seed=0))
+    assert model.n_envs == 2
+
+
+@pytest.mark.parametrize("cql_mode", ["weighted", "logsumexp"])
+@pytest.mark.parametrize("ntk_mode", ["gram", "cross"])
+def test_loss_variants(cql_mode, ntk_mode):
+    model = SimplifiedQ("MlpPolicy", "Pendulum-v1", cql_mode=cql_mode, ntk_mode=ntk_mode, cql_n_actions=3, seed=0, **SMALL)
+    model.learn(40)
+    values = model.logger.name_to_value
+    for key in ("critic_loss", "td_loss", "cql_loss", "ntk_loss", "actor_loss", "ent_coef", "q_mean", "q_max"):
+        assert np.isfinite(values[f"train/{key}"]), key
+    assert values["train/ntk_loss"] > 0
+    assert values["train/feature_dot_abs_mean"] >= 0
+
+
+def test_no_target_network_half_the_critic_parameters():
+    sq = SimplifiedQ("MlpPolicy", "Pendulum-v1", seed=0)
+    cql = CQL("MlpPolicy", "Pendulum-v1", seed=0)
+    assert sq.critic_target is None and sq.policy.critic_target is None
+    assert cql.critic_target is not None
+
+    def n_params(module):
+        return sum(p.numel() for p in module.parameters())
+
+    critic = n_params(sq.critic)
+    assert n_params(cql.critic) + n_params(cql.critic_target) == 2 * critic
+    assert n_params(sq.policy) == n_params(sq.actor) + critic
+
+
+def test_baseline_switches():
+    assert ALGOS["cql"]("MlpPolicy", "Pendulum-v1").ntk_coef == 0.0
+    dr3 = ALGOS["dr3"]("MlpPolicy", "Pendulum-v1")
+    assert dr3.dr3_coef > 0 and dr3.use_target_network
+    ln = ALGOS["sac_ln"]("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(net_arch=[8, 8]))
+    assert any(isinstance(m, th.nn.LayerNorm) for m in ln.critic.modules())
+    assert ln.policy.net_arch == [8, 8]  # user policy_kwargs merged with the preset's
+    crossq = ALGOS["crossq_cql"]("MlpPolicy", "Pendulum-v1")
+    assert crossq.critic_target is None
+    assert any("BatchRenorm" in type(m).__name__ for m in crossq.critic.modules())
+    # explicit arguments win over the preset
+    assert CQL("MlpPolicy", "Pendulum-v1", ntk_coef=0.1).ntk_coef == 0.1
+
+
+def test_critic_exposes_features():
+    model = SimplifiedQ("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(net_arch=[32, 24]))
+    obs = th.as_tensor(np.stack([model.observation_space.sample() for _ in range(5)]))
+    actions = th.rand(5, 1) * 2 - 1
+    phi = model.critic.features(obs, actions)
+    assert phi.shape == (2, 5, 24)
+    assert (phi >= 0).all()  # after the ReLU of the last hidden layer
+    q = model.critic(obs, actions)
+    # Q is the linear head on the features
+    head = model.critic.heads[0]
+    assert th.allclose(q[0].squeeze(-1), head(phi[0]).squeeze(-1), atol=1e-6)
+
+
+def test_bootstrap_uses_online_critic_without_gradient():
+    model = SimplifiedQ("MlpPolicy", "Pendulum-v1", ntk_coef=0.0, cql_alpha=0.0, seed=0, **SMALL)
+    model.learn(20)
+    # with beta = alpha = 0 the critic loss is the TD loss alone
+    values = model.logger.name_to_value
+    assert values["train/critic_loss"] == pytest.approx(values["train/td_loss"])
+
+
+def params_equal(a, b):
+    sa, sb = a.state_dict(), b.state_dict()
+    return sa.keys() == sb.keys() and all(th.equal(sa[k], sb[k]) for k in sa)
+
+
+@pytest.mark.parametrize("name", list(ALGOS))
+def test_save_load_round_trip(name, tmp_path):
+    cls = ALGOS[name]
+    model = run_smoke(cls, "MlpPolicy", "Pendulum-v1")
+    obs = np.stack([model.observation_space.sample() for _ in range(8)])
+    before = model.predict(obs, deterministic=True)[0]
+    model.save(tmp_path / "model")
+    loaded = cls.load(tmp_path / "model", env=model.get_env())
+    assert params_equal(model.policy, loaded.policy)
+    np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], before, atol=1e-6)
+    # optimiser state and entropy coefficient came back
+    assert (
+        loaded.policy.actor.optimizer.state_dict()["state"].keys() == model.policy.actor.optimizer.state_dict()["state"].keys()
+    )
+    if cls is not BC:
+        assert th.equal(loaded.log_ent_coef, model.log_ent_coef)
+        loaded.learn(20, reset_num_timesteps=False)
+    else:
+        fill_online(loaded)
+        loaded.learn(5)
+    assert loaded._n_updates > model._n_updates
+
+
+def test_policy_save_load(tmp_path):
+    model = run_smoke(SimplifiedQ, "MlpPolicy", "Pendulum-v1")
+    model.policy.save(tmp_path / "policy.pth")
+    policy = type(model.policy).load(tmp_path / "policy.pth")
+    obs = np.stack([model.observation_space.sample() for _ in range(4)])
+    np.testing.assert_allclose(
+        policy.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0], atol=1e-6
+    )
+    assert policy.critic_target is None
+
+
+def test_replay_buffer_round_trip(tmp_path):
+    model = run_smoke(SimplifiedQ, "MultiInputPolicy", DictImageEnv())
+    model.save_replay_buffer(tmp_path / "buffer.pkl")
+    size = model.replay_buffer.online_size()
+    model2 = SimplifiedQ("MultiInputPolicy", DictImageEnv(), **SMALL)
+    model2.load_replay_buffer(tmp_path / "buffer.pkl")
+    assert model2.replay_buffer.online_size() == size > 0
+    th.manual_seed(0)
+    np.random.seed(0)
+    a = model.replay_buffer.sample(8)
+    th.manual_seed(0)
+    np.random.seed(0)
+    b = model2.replay_buffer.sample(8)
+    for key in a.observations:
+        assert th.equal(a.observations[key], b.observations[key])
+    assert th.equal(a.rewards, b.rewards)
+
+
+@pytest.mark.parametrize("name", ["simplified_q", "cql", "crossq_cql"])
+def test_same_seed_same_actions_and_losses(name):
+    def run():
+        model = ALGOS[name]("MlpPolicy", "Pendulum-v1", seed=3, **SMALL)
+        model.learn(50)
+        obs = np.linspace(-1, 1, 12, dtype=np.float32).reshape(4, 3)
+        return model.predict(obs, deterministic=True)[0], dict(model.logger.name_to_value)
+
+    (actions_a, logs_a), (actions_b, logs_b) = run(), run()
+    np.testing.assert_array_equal(actions_a, actions_b)
+    for key in ("train/critic_loss", "train/actor_loss", "train/ntk_loss"):
+        assert logs_a[key] == logs_b[key]
+
+
+def test_callbacks_run(tmp_path):
+    eval_env = make_vec_env("Pendulum-v1", n_envs=1)
+    eval_cb = EvalCallback(
+        eval_env, eval_freq=30, n_eval_episodes=1, log_path=str(tmp_path), best_model_save_path=str(tmp_path)
+    )
+    ckpt_cb = CheckpointCallback(save_freq=30, save_path=str(tmp_path / "ckpt"), save_replay_buffer=True)
+    model = SimplifiedQ("MlpPolicy", "Pendulum-v1", seed=0, **SMALL)
+    model.learn(70, callback=CallbackList([eval_cb, ckpt_cb]), progress_bar=True)
+    assert eval_cb.n_calls == 70 and len(eval_cb.evaluations_results) == 2
+    assert (tmp_path / "evaluations.npz").exists()
+    assert len(list((tmp_path / "ckpt").glob("*.zip"))) == 2
+    assert len(list((tmp_path / "ckpt").glob("*replay_buffer*"))) == 2
+    model.learn(30, callback=[eval_cb])  # a plain list
+
+
+def test_bad_input():
+    with pytest.raises(AssertionError, match="only supports"):
+        SimplifiedQ("MlpPolicy", IdentityEnv(3))
+    with pytest.raises(ValueError, match="MultiInputPolicy"):
+        SimplifiedQ("MlpPolicy", SimpleMultiObsEnv(discrete_actions=False))
+    for kwargs in (dict(ntk_coef=-0.1), dict(cql_alpha=-1.0), dict(dr3_coef=-1.0)):
+        with pytest.raises(ValueError, match="non-negative"):
+            SimplifiedQ("MlpPolicy", "Pendulum-v1", **kwargs)
+    with pytest.raises(ValueError, match="n_steps"):
+        SimplifiedQ("MlpPolicy", "Pendulum-v1", n_steps=0)
+    with pytest.raises(ValueError, match="ntk_mode"):
+        SimplifiedQ("MlpPolicy", "Pendulum-v1", ntk_mode="diag")
+    with pytest.raises(ValueError, match="cql_mode"):
+        SimplifiedQ("MlpPolicy", "Pendulum-v1", cql_mode="max")
+    with pytest.raises(ValueError, match="critic_norm"):
+        SimplifiedQ("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(critic_norm="group"))
+    with pytest.raises(ValueError, match="demonstrations"):
+        SimplifiedQ("MlpPolicy", "Pendulum-v1").learn_offline(10)
+
+
+def test_action_space_is_box():
+    model = SimplifiedQ("MlpPolicy", "Pendulum-v1")
+    assert isinstance(model.action_space, spaces.Box)
+    assert model.n_steps == 3 and model.replay_buffer.n_steps == 3
+
+
+@pytest.mark.slow
+def test_learns_pendulum():
+    """Simplified Q (beta > 0, no target network) solves Pendulum-v1 (threshold measured: see docs/results.md)."""
+    model = SimplifiedQ(
+        "MlpPolicy",
+        "Pendulum-v1",
+        batch_size=128,
+        train_freq=1,
+        gradient_steps=1,
+        learning_starts=500,
+        policy_kwargs=dict(net_arch=[64, 64]),
+        seed=0,
+    )
+    model.learn(PENDULUM_STEPS)
+    mean_return, _ = evaluate_policy(model, model.get_env(), n_eval_episodes=10)
+    assert model.critic_target is None and model.ntk_coef > 0
+    assert mean_return > -400
+
+
+PENDULUM_STEPS = 6000
