@@ -42,6 +42,8 @@ class Recorder:
 
     def __init__(self, buffer, n_envs: int, dict_obs: bool, rng: np.random.Generator, success_prob: float = 0.0):
         self.buffer, self.n_envs, self.dict_obs, self.rng, self.success_prob = buffer, n_envs, dict_obs, rng, success_prob
+        # without handle_timeout_termination a timeout is a termination, as in SB3
+        self.timeouts_terminate = not buffer.handle_timeout_termination
         self.next_id = 1
         self.current = self._new_ids(n_envs)
         self.transitions = {}  # obs id -> (reward, terminated, episode_end, next id, env)
@@ -72,7 +74,8 @@ class Recorder:
         )
         for env in range(self.n_envs):
             obs_id = int(self.current[env])
-            self.transitions[obs_id] = (float(rewards[env]), bool(terminated[env]), bool(dones[env]), int(next_ids[env]), env)
+            terminal = bool(terminated[env] or (self.timeouts_terminate and timeout[env]))
+            self.transitions[obs_id] = (float(rewards[env]), terminal, bool(dones[env]), int(next_ids[env]), env)
             self.newest[env] = obs_id
             self.episodes[env].append(obs_id)
             if dones[env]:
@@ -185,6 +188,17 @@ def test_demo_n_step_and_action_scaling(dict_obs, n_steps, gamma):
         by_id.update({int(i): a / 2.0 for i, a in zip(vec[:, 0], episode.actions)})
     for obs_id, action in zip(obs_ids(batch.observations), batch.actions.numpy()):
         np.testing.assert_allclose(action, by_id[obs_id], atol=1e-6)
+
+
+def test_timeouts_terminate_without_handle_timeout_termination():
+    rng = np.random.default_rng(12)
+    buffer = make_buffer(True, 300, n_steps=3, gamma=0.9, handle_timeout_termination=False)
+    recorder = Recorder(buffer, 1, True, rng)
+    for _ in range(200):
+        recorder.step()
+    batch = buffer.sample(256)
+    check_batch(batch, recorder.transitions, set(recorder.newest.values()), 3, 0.9, True)
+    assert batch.dones.sum() > 0
 
 
 def test_demo_store_wraps_when_full():
