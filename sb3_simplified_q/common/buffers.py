@@ -56,7 +56,7 @@ class EpisodeStore:
         self.actions = np.zeros((0, n_lanes, action_dim), dtype=np.float32)
         self.rewards = np.zeros((0, n_lanes), dtype=np.float32)
         self.terminals = np.zeros((0, n_lanes), dtype=bool)  # true termination (no bootstrap)
-        self.ends = np.zeros((0, n_lanes), dtype=bool)  # last transition of an episode
+        self.stops = np.zeros((0, n_lanes), dtype=bool)  # termination or last transition of an episode
         self.valid = np.zeros((0, n_lanes), dtype=bool)  # slot holds a sampleable transition
         self.pos = np.zeros(n_lanes, dtype=np.int64)  # next slot to write
         self.wrapped = False
@@ -71,7 +71,7 @@ class EpisodeStore:
             "actions": self.actions,
             "rewards": self.rewards,
             "terminals": self.terminals,
-            "ends": self.ends,
+            "stops": self.stops,
             "valid": self.valid,
         }
 
@@ -124,8 +124,8 @@ class EpisodeStore:
         self.actions[slots[:-1], lane] = actions
         self.rewards[slots[:-1], lane] = rewards
         self.terminals[slots[:-1], lane] = terminals
-        self.ends[slots[:-1], lane] = False
-        self.ends[slots[-2], lane] = end
+        self.stops[slots[:-1], lane] = terminals
+        self.stops[slots[-2], lane] |= end
         self.valid[slots[:-1], lane] = True
         self.valid[slots[-1], lane] = False
         self.episode_length[lane] = (self.episode_length[lane] if self.running[lane] else 0) + k
@@ -142,7 +142,7 @@ class EpisodeStore:
     def truncate(self, lane: int) -> None:
         """End the running episode of a lane at its newest transition (its pending frame becomes its final one)."""
         if self.running[lane]:
-            self.ends[(self.pos[lane] - 1) % self.capacity, lane] = True
+            self.stops[(self.pos[lane] - 1) % self.capacity, lane] = True
             self.running[lane] = False
             self.wrapped |= self.pos[lane] + 1 >= self.capacity
             self.pos[lane] = (self.pos[lane] + 1) % self.capacity
@@ -185,12 +185,12 @@ class EpisodeStore:
         :return: Returns R = sum_{i<k} gamma^i r_i, dones (termination at step k - 1), discounts gamma^k and the slots
             of the next observations (frame at slot + k), each (batch_size,)
         """
-        window = (slots[:, None] + np.arange(n_steps)) % self.allocated
-        stops = self.terminals[window, lanes[:, None]] | self.ends[window, lanes[:, None]]
+        window = ((slots[:, None] + np.arange(n_steps)) % self.allocated) * self.n_lanes + lanes[:, None]
+        stops = self.stops.ravel()[window]
         first_stop = np.where(stops.any(axis=1), stops.argmax(axis=1) + 1, n_steps)
         available = (self.pos[lanes] - 1 - slots) % self.capacity + 1
         k = np.minimum(first_stop, available)
-        rewards = BaseBuffer._normalize_reward(self.rewards[window, lanes[:, None]], env)
+        rewards = BaseBuffer._normalize_reward(self.rewards.ravel()[window], env)
         weights = (gamma ** np.arange(n_steps, dtype=np.float32)) * (np.arange(n_steps) < k[:, None])
         returns = (rewards * weights).sum(axis=1)
         dones = self.terminals[(slots + k - 1) % self.allocated, lanes]
