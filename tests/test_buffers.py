@@ -267,6 +267,19 @@ def test_self_imitation_only_on_success(self_imitation):
     check_batch(batch, recorder.transitions, set(), 3, 0.9, True)
 
 
+def test_self_imitation_skips_episodes_already_overwritten():
+    buffer = make_buffer(False, 10, n_steps=2, gamma=0.9)
+    next_id = 1
+    for length in (15, 5):  # the first episode no longer fits in the 10 online slots
+        for t in range(length):
+            done = np.array([t == length - 1])
+            infos = [{"is_success": bool(done[0])}]
+            buffer.add(make_obs([next_id], False), make_obs([next_id + 1], False), np.zeros((1, 2)), np.ones(1), done, infos)
+            next_id += 1
+        next_id += 1
+    assert buffer.n_self_imitated == 1 and buffer.demo_size() == 5
+
+
 def test_pickle_round_trip_keeps_both_stores(tmp_path):
     rng = np.random.default_rng(6)
     buffer = make_buffer(True, 300, n_envs=2, n_steps=3, gamma=0.9)

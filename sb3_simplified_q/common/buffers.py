@@ -153,7 +153,7 @@ class EpisodeStore:
             ``None`` if part of it was already overwritten
         """
         length = int(self.episode_length[lane])
-        if length + 1 >= self.capacity:
+        if length + 1 > self.capacity:
             return None
         slots = (self.pos[lane] - length - 1 + np.arange(length + 1)) % self.capacity
         frames = {key: array[slots, lane] for key, array in self.frames.items()}
@@ -333,7 +333,7 @@ class _DemoBufferMixin:
 
     def _imitate(self, lane: int) -> None:
         episode = self.online.last_episode(lane)
-        if episode is not None:
+        if episode is not None and len(episode[1]) + 1 <= self.demo.capacity:
             frames, actions, rewards, terminals = episode
             self.demo.write(0, frames, actions, rewards, terminals, end=True)
             self.n_self_imitated += 1
