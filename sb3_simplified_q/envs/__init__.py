@@ -1,6 +1,7 @@
 """Gymnasium environments of the package, registered on import.
 
-``VacuumGrasp-v0`` is a MuJoCo model of the paper's image-based vacuum-grasping task;
+``VacuumGrasp-v0`` is a MuJoCo model of the paper's image-based vacuum-grasping task (``VacuumGraspState-v0``:
+the same env with ``obs_mode="state"``);
 ``RobomimicLift-v0``, ``RobomimicCan-v0`` and ``RobomimicSquare-v0`` wrap robosuite with
 robomimic's low-dim observations. Entry points are strings, so importing this module does
 not import MuJoCo models or robosuite.
@@ -8,7 +9,8 @@ not import MuJoCo models or robosuite.
 
 from gymnasium.envs.registration import register, registry
 
-from sb3_simplified_q.envs.demonstrators import collect_demos, make_demonstrator
+from sb3_simplified_q.envs.demo_cache import ensure_demos
+from sb3_simplified_q.envs.demonstrators import DEMONSTRATORS, collect_demos, make_demonstrator
 
 if "VacuumGrasp-v0" not in registry:
     register(
@@ -16,6 +18,16 @@ if "VacuumGrasp-v0" not in registry:
         entry_point="sb3_simplified_q.envs.vacuum_grasp:VacuumGraspEnv",
         max_episode_steps=60,
     )
+
+# The state mode under its own id, so that the RL Zoo (which keys hyperparameters by env id) can hold both modes
+if "VacuumGraspState-v0" not in registry:
+    register(
+        id="VacuumGraspState-v0",
+        entry_point="sb3_simplified_q.envs.vacuum_grasp:VacuumGraspEnv",
+        max_episode_steps=60,
+        kwargs={"obs_mode": "state"},
+    )
+DEMONSTRATORS.setdefault("VacuumGraspState-v0", DEMONSTRATORS["VacuumGrasp-v0"])
 
 for _task in ("Lift", "Can", "Square"):
     if f"Robomimic{_task}-v0" not in registry:
@@ -25,4 +37,4 @@ for _task in ("Lift", "Can", "Square"):
             kwargs={"task": _task},
         )
 
-__all__ = ["collect_demos", "make_demonstrator"]
+__all__ = ["collect_demos", "ensure_demos", "make_demonstrator"]
