@@ -1,6 +1,16 @@
 """sb3-simplified-q: Simplified Q and offline-to-online RL from scarce demonstrations for Stable-Baselines3."""
 
 from sb3_simplified_q.bc import BC
+from sb3_simplified_q.common.buffers import DemoReplayBuffer, DictDemoReplayBuffer
+from sb3_simplified_q.common.datasets import (
+    DemoDataError,
+    DemoDataset,
+    Episode,
+    RecordEpisodes,
+    load_robomimic_hdf5,
+    record_episodes,
+    write_robomimic_hdf5,
+)
 from sb3_simplified_q.simplified_q import CQL, DR3, SACLN, CrossQCQL, SimplifiedQ
 
 __version__ = "0.1.0"
@@ -15,4 +25,22 @@ ALGOS = {
     "bc": BC,
 }
 
-__all__ = ["ALGOS", "BC", "CQL", "DR3", "SACLN", "CrossQCQL", "SimplifiedQ", "__version__"]
+__all__ = [
+    "ALGOS",
+    "BC",
+    "CQL",
+    "DR3",
+    "SACLN",
+    "CrossQCQL",
+    "DemoDataError",
+    "DemoDataset",
+    "DemoReplayBuffer",
+    "DictDemoReplayBuffer",
+    "Episode",
+    "RecordEpisodes",
+    "SimplifiedQ",
+    "__version__",
+    "load_robomimic_hdf5",
+    "record_episodes",
+    "write_robomimic_hdf5",
+]

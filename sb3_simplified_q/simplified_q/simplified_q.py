@@ -481,10 +481,11 @@ class CQL(SimplifiedQ):
 class DR3(SimplifiedQ):
     """
     CQL + DR3 (Kumar et al., 2021): target critic, and the batch mean of the unsquared dot products of
-    consecutive features ``Phi(s, a)^T Phi(s_n, a_n)`` as regulariser (``dr3_coef``, 0.03 by default).
+    consecutive features ``Phi(s, a)^T Phi(s_n, a_n)`` as regulariser (``dr3_coef``, 0.001 by default as in
+    the DR3 paper's CQL experiments).
     """
 
-    preset: ClassVar[dict[str, Any]] = {"use_target_network": True, "ntk_coef": 0.0, "dr3_coef": 0.03}
+    preset: ClassVar[dict[str, Any]] = {"use_target_network": True, "ntk_coef": 0.0, "dr3_coef": 0.001}
 
 
 class SACLN(SimplifiedQ):
