@@ -16,6 +16,7 @@ grasp holds weakly and the pressure reading shows a partial seal.
 
 from __future__ import annotations
 
+import math
 import os
 from collections import deque
 from dataclasses import dataclass
@@ -91,12 +92,6 @@ HOLD_SEAL = 0.25  # seal quality above which the item counts as held by suction
 PRESSURE_LEAK = 0.08  # pressure reading with the vacuum on and no seal
 PRESSURE_RATE = 0.6  # fraction of the way to the new pressure covered in one control step
 PRESSURE_NOISE = 0.005
-
-
-def _quat_to_mat(quat: np.ndarray) -> np.ndarray:
-    mat = np.empty(9)
-    mujoco.mju_quat2Mat(mat, quat)
-    return mat.reshape(3, 3)
 
 
 def _mat_to_quat(mat: np.ndarray) -> np.ndarray:
@@ -196,6 +191,7 @@ class VacuumGraspEnv(gym.Env):
         self.render_mode = render_mode
         self.item = ITEM_TYPES[item_type]
         self.item_type = item_type
+        self._item_half = np.asarray(self.item.half_size)
         self.item_rgb = _item_rgb(item_color)
         self.n_items = int(n_items)
         self.lighting = lighting
@@ -298,23 +294,23 @@ class VacuumGraspEnv(gym.Env):
 
     def item_face(self, i: int = 0) -> Face:
         """:return: The flat face of item ``i`` that the cup faces most (where suction can seal), and the tool on it."""
-        pos, quat = self.item_pose(i)
-        rot = _quat_to_mat(quat)
-        tcp, tool = self.tool_pose()
-        tool_z = rot.T @ tool[:, 2]
-        half = np.asarray(self.item.half_size)
+        d, body = self.data, self._item_bodies[i]
+        pos, rot = d.xpos[body], d.xmat[body].reshape(3, 3)
+        tcp, tool_z = d.site_xpos[self._tcp], d.site_xmat[self._tcp].reshape(3, 3)[:, 2]
+        local_z = rot.T @ tool_z
+        half = self._item_half
         if self.item.shape == "box":
-            axis = int(np.argmax(np.abs(tool_z)))
+            axis = max(range(3), key=lambda k: abs(local_z[k]))
             lateral = [k for k in range(3) if k != axis]
             face_half, normal_half = half[lateral], half[axis]
         else:
             axis, lateral = 2, [0, 1]
-            face_half, normal_half = np.array([half[0], half[0]]), half[1]
-        normal = (-1.0 if tool_z[axis] > 0 else 1.0) * rot[:, axis]
+            face_half, normal_half = half[[0, 0]], half[1]
+        normal = (-1.0 if local_z[axis] > 0 else 1.0) * rot[:, axis]
         center = pos + normal_half * normal
         axes = rot[:, lateral].T
-        tilt = float(np.arccos(np.clip(-np.dot(tool[:, 2], normal), -1.0, 1.0)))
-        return Face(center, normal, axes, face_half, axes @ (tcp - center), float(np.dot(tcp - center, normal)), tilt)
+        tilt = math.acos(min(1.0, max(-1.0, -float(tool_z @ normal))))
+        return Face(center, normal, axes, face_half, axes @ (tcp - center), float((tcp - center) @ normal), tilt)
 
     def seal(self, i: int = 0) -> float:
         """
@@ -396,11 +392,12 @@ class VacuumGraspEnv(gym.Env):
         d.ctrl[:6] = self._joint_velocity(twist)
         max_force = 0.0
         for _ in range(SEAL_UPDATES):
-            d.ctrl[self._suction] = float(self._vacuum_on) * max(self.seal(i) for i in range(self.n_items))
+            d.ctrl[self._suction] = max(self.seal(i) for i in range(self.n_items)) if self._vacuum_on else 0.0
             mujoco.mj_step(self.model, d, nstep=self._substeps)
             q = d.qpos[self._arm_qpos]
             d.act[:6] = np.clip(d.act[:6], q - SERVO_WINDUP, q + SERVO_WINDUP)
             max_force = max(max_force, self._collision_force())
+        mujoco.mj_forward(self.model, d)  # positions and velocities of the new state
         seals = [self.seal(i) for i in range(self.n_items)]
         target = float(self._vacuum_on) * (PRESSURE_LEAK + (0.95 - PRESSURE_LEAK) * max(seals))
         self._pressure += PRESSURE_RATE * (target - self._pressure)
@@ -422,20 +419,17 @@ class VacuumGraspEnv(gym.Env):
     def _collision_force(self) -> float:
         """Normal force of the arm's contacts with the bin and the table, and of its links (not the cup face) with items."""
         d = self.data
-        total = 0.0
+        geom = d.contact.geom
+        arm = self._is_arm_geom[geom]
+        arm_geom = np.where(arm[:, 0], geom[:, 0], geom[:, 1])
+        other = np.where(arm[:, 0], geom[:, 1], geom[:, 0])
+        counted = (arm[:, 0] != arm[:, 1]) & (d.contact.efc_address >= 0)
+        counted &= self._is_static_geom[other] | (arm_geom != self._cup_geom)
         force = np.zeros(6)
-        for k in range(d.ncon):
-            contact = d.contact[k]
-            if contact.efc_address < 0:
-                continue
-            g1, g2 = contact.geom
-            arm1, arm2 = self._is_arm_geom[g1], self._is_arm_geom[g2]
-            if arm1 == arm2:
-                continue
-            arm_geom, other = (g1, g2) if arm1 else (g2, g1)
-            if self._is_static_geom[other] or arm_geom != self._cup_geom:
-                mujoco.mj_contactForce(self.model, d, k, force)
-                total += abs(force[0])
+        total = 0.0
+        for k in np.flatnonzero(counted):
+            mujoco.mj_contactForce(self.model, d, int(k), force)
+            total += abs(force[0])
         return total
 
     def _p_stop_reason(self, contact_force: float) -> str:

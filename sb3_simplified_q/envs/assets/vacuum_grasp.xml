@@ -15,15 +15,15 @@ margin and gap, so it attracts an item within 1 cm without touching it. The item
   </option>
 
   <visual>
-    <quality shadowsize="0" offsamples="0"/>
+    <!-- no shadows, no multisampling and coarse tessellation: the 64x64 wrist camera renders in well under 1 ms -->
+    <quality shadowsize="0" offsamples="0" numslices="12" numstacks="6"/>
     <global offwidth="320" offheight="240"/>
     <headlight ambient="0.35 0.35 0.35" diffuse="0.45 0.45 0.45" specular="0 0 0"/>
     <map znear="0.01"/>
   </visual>
 
   <asset>
-    <texture name="grid" type="2d" builtin="checker" rgb1="0.55 0.55 0.55" rgb2="0.5 0.5 0.5" width="64" height="64"/>
-    <material name="floor" texture="grid" texrepeat="8 8"/>
+    <material name="floor" rgba="0.5 0.5 0.52 1"/>
     <material name="table" rgba="0.62 0.55 0.45 1"/>
     <material name="bin" rgba="0.2 0.35 0.6 1"/>
     <material name="bin_floor" rgba="0.28 0.42 0.66 1"/>
@@ -46,8 +46,7 @@ margin and gap, so it attracts an item within 1 cm without touching it. The item
   </default>
 
   <worldbody>
-    <light name="key" pos="0.6 -0.6 1.6" dir="0 0.5 -1" diffuse="0.5 0.5 0.5" specular="0.1 0.1 0.1" castshadow="false"/>
-    <light name="fill" pos="0.2 0.6 1.4" dir="0.2 -0.4 -1" diffuse="0.25 0.25 0.25" specular="0 0 0" castshadow="false"/>
+    <light name="key" pos="0.6 -0.6 1.6" dir="0 0.5 -1" diffuse="0.6 0.6 0.6" specular="0.1 0.1 0.1" castshadow="false"/>
     <geom name="floor" type="plane" pos="0 0 -0.75" size="2 2 0.1" material="floor" contype="0" conaffinity="0"/>
 
     <!-- table top at z = 0 -->
@@ -63,7 +62,7 @@ margin and gap, so it attracts an item within 1 cm without touching it. The item
     </body>
 
     <!-- third-person camera for render_mode="rgb_array" -->
-    <camera name="scene" pos="1.35 -0.9 0.95" mode="targetbody" target="bin" fovy="45"/>
+    <camera name="scene" pos="1.2 -0.75 0.8" mode="targetbody" target="bin" fovy="45"/>
 
     <!-- arm -->
     <body name="base" pos="0 0 0" childclass="arm" gravcomp="1">
