@@ -11,7 +11,6 @@ from sb3_simplified_q import ALGOS, BC, CQL, SimplifiedQ
 from sb3_simplified_q.common.buffers import DemoReplayBuffer, DictDemoReplayBuffer
 from tests.conftest import DictImageEnv
 
-RL_ALGOS = {name: cls for name, cls in ALGOS.items() if name != "bc"}
 SMALL = dict(batch_size=16, train_freq=1, gradient_steps=1, learning_starts=10, policy_kwargs=dict(net_arch=[16, 16]))
 
 
@@ -64,9 +63,9 @@ def test_smoke_cnn(name):
     assert isinstance(model.replay_buffer, DemoReplayBuffer)
 
 
-@pytest.mark.parametrize("name", list(RL_ALGOS))
+@pytest.mark.parametrize("name", ["simplified_q", "cql", "crossq_cql"])
 def test_smoke_two_vec_envs(name):
-    model = run_smoke(RL_ALGOS[name], "MlpPolicy", make_vec_env("Pendulum-v1", n_envs=2, seed=0))
+    model = run_smoke(ALGOS[name], "MlpPolicy", make_vec_env("Pendulum-v1", n_envs=2, seed=0))
     assert model.n_envs == 2
 
 
@@ -245,21 +244,27 @@ def test_action_space_is_box():
 
 @pytest.mark.slow
 def test_learns_pendulum():
-    """Simplified Q (beta > 0, no target network) solves Pendulum-v1 (threshold measured: see docs/results.md)."""
+    """
+    Simplified Q (beta > 0, no target network) solves Pendulum-v1 in 10k steps.
+
+    Measured (docs/results.md): mean return -151 (seed 0) and -140 (seed 1) over 10 episodes; SAC-scale rewards
+    (-16 per step) make the paper's beta = 0.2 and the CQL penalty (meant for 0/1 rewards) too strong for this
+    online task, so the test uses beta = 0.01 and no CQL term, as an online RL user would.
+    """
     model = SimplifiedQ(
         "MlpPolicy",
         "Pendulum-v1",
+        learning_rate=1e-3,
         batch_size=128,
         train_freq=1,
         gradient_steps=1,
         learning_starts=500,
+        ntk_coef=0.01,
+        cql_alpha=0.0,
         policy_kwargs=dict(net_arch=[64, 64]),
         seed=0,
     )
-    model.learn(PENDULUM_STEPS)
+    model.learn(10_000)
     mean_return, _ = evaluate_policy(model, model.get_env(), n_eval_episodes=10)
     assert model.critic_target is None and model.ntk_coef > 0
     assert mean_return > -400
-
-
-PENDULUM_STEPS = 6000
