@@ -481,10 +481,13 @@ class RobomimicDemonstrator:
         nut_yaw = 0.0
 
         def over_peg(height: float) -> np.ndarray:
-            """Gripper position that puts the nut's centre at ``height`` over the peg, turning it to fit."""
-            self._angle = self._gripper_angle() + _wrap(nut_yaw - self._object_yaw())
+            """Gripper position that puts the nut's centre over the peg, turning it to fit; lowered to ``height`` only
+            while the nut is aligned with the peg."""
+            turn = _wrap(nut_yaw - self._object_yaw())
+            self._angle = self._gripper_angle() + turn
             nut = self._object_pos()
-            return self._eef() + np.array([peg[0] - nut[0], peg[1] - nut[1], height - nut[2]])
+            aligned = np.linalg.norm(peg[:2] - nut[:2]) < 0.01 and abs(turn) < 0.1
+            return self._eef() + np.array([peg[0] - nut[0], peg[1] - nut[1], (height if aligned else carry) - nut[2]])
 
         while True:
             # fingers close across the handle, which points along the nut's x axis
@@ -492,7 +495,12 @@ class RobomimicDemonstrator:
                 lambda: np.array(self._data.site_xpos[handle]),
                 lambda: _nearest(self._object_yaw() + np.pi / 2, self._gripper_angle(), np.pi),
             )
-            nut_yaw = _nearest(0.0, self._object_yaw(), np.pi / 2)  # the square hole fits the peg every quarter turn
+            # the square hole fits the peg every quarter turn: of the two within a quarter turn, point the handle more
+            # towards the robot, so that the gripper holding it stays within reach over the peg
+            yaw = self._object_yaw()
+            nearest = _nearest(0.0, yaw, np.pi / 2)
+            turns = [nearest + k * np.pi / 2 for k in (-1, 0, 1) if abs(nearest + k * np.pi / 2 - yaw) <= np.pi / 2]
+            nut_yaw = min(turns, key=np.cos)
             yield from self._move_to(np.array([*self._eef()[:2], carry + 0.02]), tolerance=0.02, held=True)
             yield from self._move_to(lambda: over_peg(carry), tolerance=0.004, max_steps=200, held=True)
             yield from self._move_to(lambda: over_peg(table + 0.02), tolerance=0.01, max_steps=80, held=True)
