@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import torch as th
@@ -16,28 +17,112 @@ from stable_baselines3.common.torch_layers import (
     NatureCNN,
 )
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
-from stable_baselines3.sac.policies import SACPolicy
+from stable_baselines3.sac.policies import Actor, SACPolicy
 from torch import nn
 
+from sb3_simplified_q.common.extractors import ImageDictExtractor
+
 CRITIC_NORMS = (None, "layer", "batch")
+#: ``mixed_precision`` option -> autocast dtype
+MIXED_PRECISION = {None: None, "bf16": th.bfloat16}
+
+
+class MixedPrecisionSequential(nn.Sequential):
+    """
+    ``nn.Sequential`` run under ``torch.autocast`` to ``autocast_dtype`` (``None``: in full precision) that returns
+    float32: the matrix products run in bfloat16 while parameters, gradients, optimiser state and the losses computed
+    from the output stay float32. The state dict is that of ``nn.Sequential``.
+
+    :param layers: The layers
+    :param autocast_dtype: Autocast dtype (``torch.bfloat16``) or ``None``
+    """
+
+    def __init__(self, *layers: nn.Module, autocast_dtype: th.dtype | None = None):
+        super().__init__(*layers)
+        self.autocast_dtype = autocast_dtype
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        if self.autocast_dtype is None:
+            return super().forward(x)
+        with th.autocast(x.device.type, dtype=self.autocast_dtype):
+            return super().forward(x).float()
+
+
+class EnsembleLinear(nn.Module):
+    """
+    ``n_members`` independent linear layers applied as one batched matrix product.
+
+    Each member is initialised as ``nn.Linear`` (uniform in ``+-1/sqrt(in_features)``).
+
+    :param n_members: Number of members
+    :param in_features: Input size
+    :param out_features: Output size
+    """
+
+    def __init__(self, n_members: int, in_features: int, out_features: int):
+        super().__init__()
+        bound = 1.0 / math.sqrt(in_features)
+        self.weight = nn.Parameter(th.empty(n_members, in_features, out_features).uniform_(-bound, bound))
+        self.bias = nn.Parameter(th.empty(n_members, 1, out_features).uniform_(-bound, bound))
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        """
+        :param x: Input shared by every member ``(B, in_features)`` or one per member ``(n_members, B, in_features)``
+        :return: ``(n_members, B, out_features)``
+        """
+        if x.dim() == 2:
+            x = x.expand(self.weight.shape[0], -1, -1)
+        return th.baddbmm(self.bias, x, self.weight)
+
+
+class EnsembleLayerNorm(nn.LayerNorm):
+    """LayerNorm over the last dimension with one affine transform per member, computed in float32."""
+
+    def __init__(self, n_members: int, width: int, eps: float = 1e-5):
+        super().__init__(width, eps=eps, elementwise_affine=False)
+        self.weight = nn.Parameter(th.ones(n_members, 1, width))
+        self.bias = nn.Parameter(th.zeros(n_members, 1, width))
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        return th.nn.functional.layer_norm(x.float(), self.normalized_shape, eps=self.eps) * self.weight + self.bias
+
+
+class EnsembleBatchRenorm(nn.Module):
+    """
+    Batch renormalisation (CrossQ's ``BatchRenorm1d``) of each member over the batch, computed in float32: the members'
+    features side by side form the features of one ``BatchRenorm1d``, so each has its own statistics.
+    """
+
+    def __init__(self, n_members: int, width: int, batch_norm_kwargs: dict[str, Any] | None = None):
+        super().__init__()
+        self.norm = BatchRenorm1d(n_members * width, **(batch_norm_kwargs or {}))
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        n_members, batch, width = x.shape
+        flat = x.float().transpose(0, 1).reshape(batch, n_members * width)
+        return self.norm(flat).reshape(batch, n_members, width).transpose(0, 1)
 
 
 def make_feature_trunk(
+    n_critics: int,
     input_dim: int,
     net_arch: list[int],
     activation_fn: type[nn.Module],
     norm: str | None = None,
     batch_norm_kwargs: dict[str, Any] | None = None,
-) -> nn.Sequential:
+    autocast_dtype: th.dtype | None = None,
+) -> MixedPrecisionSequential:
     """
-    Hidden layers of one critic: ``Linear -> [LayerNorm | BatchRenorm] -> activation`` per width.
-    Its output is the penultimate feature ``Phi(s, a)`` that the regularisers act on.
+    Hidden layers of all critics at once: ``EnsembleLinear -> [LayerNorm | BatchRenorm] -> activation`` per width.
+    Its output ``(n_critics, B, net_arch[-1])`` is the penultimate feature ``Phi_i(s, a)`` the regularisers act on.
 
+    :param n_critics: Number of critics
     :param input_dim: Size of the (features, action) input
     :param net_arch: Hidden widths (at least one)
     :param activation_fn: Activation after each hidden layer
     :param norm: ``None``, ``"layer"`` (SAC+LN) or ``"batch"`` (CrossQ's batch renormalisation)
     :param batch_norm_kwargs: Keyword arguments of ``BatchRenorm1d``
+    :param autocast_dtype: Run the trunk under autocast to this dtype (``None``: full precision)
     :return: The trunk
     """
     if norm not in CRITIC_NORMS:
@@ -47,20 +132,21 @@ def make_feature_trunk(
     layers: list[nn.Module] = []
     last_dim = input_dim
     for width in net_arch:
-        layers.append(nn.Linear(last_dim, width))
+        layers.append(EnsembleLinear(n_critics, last_dim, width))
         if norm == "layer":
-            layers.append(nn.LayerNorm(width))
+            layers.append(EnsembleLayerNorm(n_critics, width))
         elif norm == "batch":
-            layers.append(BatchRenorm1d(width, **(batch_norm_kwargs or {})))
+            layers.append(EnsembleBatchRenorm(n_critics, width, batch_norm_kwargs))
         layers.append(activation_fn())
         last_dim = width
-    return nn.Sequential(*layers)
+    return MixedPrecisionSequential(*layers, autocast_dtype=autocast_dtype)
 
 
 class FeatureCritic(BaseModel):
     """
     Ensemble of ``n_critics`` Q-networks ``Q_i(s, a) = w_i^T Phi_i(s, a) + b_i`` that expose their
-    penultimate features ``Phi_i``.
+    penultimate features ``Phi_i``. The hidden layers of all critics run as one batched matrix product per layer
+    (``EnsembleLinear``); the linear heads ``heads[i]`` run in float32.
 
     :param observation_space: Observation space
     :param action_space: Action space
@@ -74,6 +160,7 @@ class FeatureCritic(BaseModel):
         (then it is not trained by the critic loss, as in SB3's SAC)
     :param norm: Normalisation in the hidden layers: ``None``, ``"layer"`` or ``"batch"``
     :param batch_norm_kwargs: Keyword arguments of ``BatchRenorm1d`` (``norm="batch"``)
+    :param autocast_dtype: Run the hidden layers under autocast to this dtype (``None``: full precision)
     """
 
     features_extractor: BaseFeaturesExtractor
@@ -91,6 +178,7 @@ class FeatureCritic(BaseModel):
         share_features_extractor: bool = True,
         norm: str | None = None,
         batch_norm_kwargs: dict[str, Any] | None = None,
+        autocast_dtype: th.dtype | None = None,
     ):
         super().__init__(
             observation_space,
@@ -104,9 +192,8 @@ class FeatureCritic(BaseModel):
         self.share_features_extractor = share_features_extractor
         self.n_critics = n_critics
         self.norm = norm
-        self.trunks = nn.ModuleList(
-            make_feature_trunk(features_dim + action_dim, net_arch, activation_fn, norm, batch_norm_kwargs)
-            for _ in range(n_critics)
+        self.trunk = make_feature_trunk(
+            n_critics, features_dim + action_dim, net_arch, activation_fn, norm, batch_norm_kwargs, autocast_dtype
         )
         self.heads = nn.ModuleList(nn.Linear(net_arch[-1], 1) for _ in range(n_critics))
         self.latent_dim = net_arch[-1]
@@ -127,10 +214,9 @@ class FeatureCritic(BaseModel):
 
         :param embedding: Observation features from ``embed``, shape ``(B, features_dim)``
         :param actions: Actions in ``[-1, 1]``, shape ``(B, action_dim)``
-        :return: Q-values ``(n_critics, B)`` and features ``(n_critics, B, latent_dim)``
+        :return: Q-values ``(n_critics, B)`` and features ``(n_critics, B, latent_dim)``, float32
         """
-        qf_input = th.cat([embedding, actions], dim=1)
-        phis = th.stack([trunk(qf_input) for trunk in self.trunks])
+        phis = self.trunk(th.cat([embedding, actions], dim=1))
         q_values = th.stack([head(phi).squeeze(-1) for head, phi in zip(self.heads, phis)])
         return q_values, phis
 
@@ -177,6 +263,13 @@ class SimplifiedQPolicy(SACPolicy):
     :param critic_norm: Normalisation in the critic's hidden layers: ``None``, ``"layer"`` or ``"batch"``
     :param critic_activation_fn: Activation of the critic's hidden layers (default: ``activation_fn``)
     :param batch_norm_kwargs: Keyword arguments of ``BatchRenorm1d`` (``critic_norm="batch"``)
+    :param mixed_precision: ``"bf16"`` runs the MLPs of the actor and of the critics under bfloat16 autocast (AMX on
+        recent Intel CPUs, tensor cores on GPUs); parameters, optimiser state, features extractors, Q-value heads and
+        losses stay float32. ``None`` (default): float32 throughout.
+
+    With ``ImageDictExtractor`` (the paper's image encoder) the extractor scales the images itself (SB3's
+    ``normalize_images`` is turned off), and an end-to-end (``"e2e"``) encoder cannot be shared: the actor and the critic
+    get one each, so that the actor never backpropagates into the critic's encoder.
     """
 
     critic: FeatureCritic
@@ -204,14 +297,20 @@ class SimplifiedQPolicy(SACPolicy):
         critic_norm: str | None = None,
         critic_activation_fn: type[nn.Module] | None = None,
         batch_norm_kwargs: dict[str, Any] | None = None,
+        mixed_precision: str | None = None,
     ):
         if critic_norm not in CRITIC_NORMS:
             raise ValueError(f"Unknown critic_norm {critic_norm!r}, expected one of {CRITIC_NORMS}")
+        if mixed_precision not in MIXED_PRECISION:
+            raise ValueError(f"Unknown mixed_precision {mixed_precision!r}, expected one of {tuple(MIXED_PRECISION)}")
+        if getattr(features_extractor_class, "scales_images", False):
+            normalize_images = False
         # Read by ``_build``, which ``SACPolicy.__init__`` calls
         self.use_target_network = use_target_network
         self.critic_norm = critic_norm
         self.critic_activation_fn = critic_activation_fn
         self.batch_norm_kwargs = batch_norm_kwargs
+        self.mixed_precision = mixed_precision
         super().__init__(
             observation_space,
             action_space,
@@ -236,14 +335,48 @@ class SimplifiedQPolicy(SACPolicy):
             norm=self.critic_norm,
             batch_norm_kwargs=self.batch_norm_kwargs,
             activation_fn=self.critic_activation_fn or self.activation_fn,
+            autocast_dtype=MIXED_PRECISION[self.mixed_precision],
         )
         super()._build(lr_schedule)
         if not self.use_target_network:
             self.critic_target = None
 
+    def make_actor(self, features_extractor: BaseFeaturesExtractor | None = None) -> Actor:
+        actor = super().make_actor(features_extractor)
+        extractor = actor.features_extractor
+        if self.share_features_extractor and isinstance(extractor, ImageDictExtractor) and not extractor.frozen:
+            raise ValueError(
+                "encoder_mode='e2e' gives the actor and the critic their own encoder: "
+                "use share_features_extractor=False (or a frozen encoder)"
+            )
+        actor.latent_pi = MixedPrecisionSequential(*actor.latent_pi, autocast_dtype=MIXED_PRECISION[self.mixed_precision])
+        return actor
+
     def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> FeatureCritic:
         critic_kwargs = self._update_features_extractor(self.critic_kwargs, features_extractor)
         return FeatureCritic(**critic_kwargs).to(self.device)
+
+    def latent_encoder(self) -> ImageDictExtractor:
+        """
+        The frozen image extractor whose latents a ``LatentCacheReplayBuffer`` caches: the critic's, which is the actor's
+        (shared) or an identical copy (the same checkpoint or the same ``encoder_seed``).
+
+        :return: The extractor
+        :raises ValueError: If the encoder is not a frozen ``ImageDictExtractor`` or the actor's differs
+        """
+        extractor = self.critic.features_extractor
+        if not isinstance(extractor, ImageDictExtractor) or not extractor.frozen:
+            raise ValueError(
+                "A latent cache needs features_extractor_class=ImageDictExtractor with encoder_mode 'frozen' or 'random', "
+                f"got {type(extractor).__name__}"
+                + (f" ({extractor.encoder_mode})" if isinstance(extractor, ImageDictExtractor) else "")
+            )
+        actor_state, critic_state = self.actor.features_extractor.state_dict(), extractor.state_dict()
+        if actor_state.keys() != critic_state.keys() or not all(
+            th.equal(actor_state[k], critic_state[k]) for k in actor_state
+        ):
+            raise ValueError("The actor's and the critic's frozen encoders differ: the cached latents would fit only one")
+        return extractor
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
@@ -253,6 +386,7 @@ class SimplifiedQPolicy(SACPolicy):
             critic_norm=self.critic_norm,
             critic_activation_fn=self.critic_activation_fn,
             batch_norm_kwargs=self.batch_norm_kwargs,
+            mixed_precision=self.mixed_precision,
         )
         return data
 

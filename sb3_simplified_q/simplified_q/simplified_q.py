@@ -269,6 +269,8 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
             self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.lr_schedule(1))
         else:
             self.ent_coef_tensor = th.tensor(float(self.ent_coef), device=self.device)
+        if hasattr(self.replay_buffer, "attach_encoder"):  # LatentCacheReplayBuffer: latents of the frozen encoder
+            self.replay_buffer.attach_encoder(self.policy.latent_encoder())
         self._add_demos()
 
     def _setup_lr_schedule(self) -> None:

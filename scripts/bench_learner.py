@@ -1,0 +1,274 @@
+"""
+Gradient updates per second of the learners, measured in one run so that the ratios share the machine's load.
+
+[a] low-dim observations: SimplifiedQ vs SB3's SAC vs sb3-contrib's CrossQ, same widths and batch size.
+[b] image task (64x64x3 image + proprio + vacuum), batch 256: SB3's SAC with MultiInputPolicy defaults (NatureCNN)
+    vs SimplifiedQ with a frozen encoder and the latent cache (at SAC's widths and at the paper's widths).
+[c] the paper's block: 60 updates at batch 512, actor 64x64 tanh, twin 2048x2048 ReLU critics, frozen encoder + cache;
+    end to end (E2E, an encoder each for actor and critic), timed over fewer updates and scaled to 60.
+[d] bf16 autocast vs float32 on the same blocks; the batched critic ensemble vs a loop over critics.
+
+Only ``train()`` is timed (sampling included), on buffers filled with random data beforehand.
+
+Example::
+
+    python scripts/bench_learner.py --threads 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+from collections.abc import Callable
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from sb3_contrib import CrossQ
+from stable_baselines3 import SAC
+from stable_baselines3.common.logger import configure
+from torch import nn
+
+from sb3_simplified_q import SimplifiedQ
+from sb3_simplified_q.common.datasets import DemoDataset, Episode
+from sb3_simplified_q.common.extractors import ImageEncoder, image_policy_kwargs, save_encoder
+from sb3_simplified_q.common.latent_cache import LatentCacheReplayBuffer
+from sb3_simplified_q.simplified_q.policies import make_feature_trunk
+
+CPU_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_tile", "amx_bf16")
+
+
+class BenchEnv(gym.Env):
+    """Spaces of the grasp task (``image=True``: 64x64x3 image, 13-d proprio, vacuum) or a low-dim task; 7-d actions."""
+
+    def __init__(self, image: bool, obs_dim: int = 19):
+        super().__init__()
+        if image:
+            self.observation_space = spaces.Dict(
+                {
+                    "image": spaces.Box(0, 255, (64, 64, 3), np.uint8),
+                    "proprio": spaces.Box(-np.inf, np.inf, (13,), np.float32),
+                    "vacuum": spaces.Box(0.0, 1.0, (1,), np.float32),
+                }
+            )
+        else:
+            self.observation_space = spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, (7,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        return self.observation_space.sample(), 0.0, False, False, {}
+
+
+def cpu_features() -> str:
+    flags: set[str] = set()
+    if os.path.exists("/proc/cpuinfo"):
+        with open("/proc/cpuinfo") as cpuinfo:
+            flags = next((set(line.split(":")[1].split()) for line in cpuinfo if line.startswith("flags")), set())
+    found = [flag for flag in CPU_FLAGS if flag in flags]
+    return f"torch {th.__version__}, kernels {th.backends.cpu.get_cpu_capability()}, CPU flags {' '.join(found) or 'n/a'}"
+
+
+def random_episodes(space: spaces.Space, n_transitions: int, length: int = 60, seed: int = 0) -> DemoDataset:
+    """Random episodes (channel-last images, as an env gives them) to fill the demo store in bulk."""
+    rng = np.random.default_rng(seed)
+    keys = space.spaces if isinstance(space, spaces.Dict) else {"obs": space}
+    episodes = []
+    for _ in range(max(1, n_transitions // length)):
+        frames = {
+            key: rng.integers(0, 256, (length + 1, *box.shape), dtype=np.uint8)
+            if box.dtype == np.uint8
+            else rng.uniform(0, 1, (length + 1, *box.shape)).astype(np.float32)
+            for key, box in keys.items()
+        }
+        episodes.append(
+            Episode(
+                observations={k: v[:-1] for k, v in frames.items()},
+                next_observations={k: v[1:] for k, v in frames.items()},
+                actions=rng.uniform(-1, 1, (length, 7)).astype(np.float32),
+                rewards=rng.standard_normal(length).astype(np.float32),
+                dones=np.zeros(length, bool),
+            )
+        )
+    return DemoDataset(episodes)
+
+
+def fill_online(model, n_transitions: int) -> None:
+    """Fill an SB3 replay buffer step by step with random transitions (as the model's env gives them)."""
+    env = model.get_env()
+    obs = env.reset()
+    for _ in range(n_transitions):
+        action = np.array([env.action_space.sample()])
+        next_obs, reward, done, infos = env.step(action)
+        model.replay_buffer.add(obs, next_obs, action, reward, done, infos)
+        obs = next_obs
+
+
+def prepared(model, n_transitions: int):
+    """The model with a filled buffer and a silent logger."""
+    if hasattr(model.replay_buffer, "add_demos"):
+        model.replay_buffer.add_demos(random_episodes(model.env.envs[0].observation_space, n_transitions))
+    else:
+        fill_online(model, n_transitions)
+    model.set_logger(configure(None, []))
+    return model
+
+
+def seconds_per_update(models: dict[str, object], n_updates: dict[str, int], repeats: int) -> dict[str, float]:
+    """Best time per update over ``repeats`` rounds, the models interleaved within each round (after a warm-up)."""
+    best = dict.fromkeys(models, float("inf"))
+    for model in models.values():
+        model.train(gradient_steps=2, batch_size=model.batch_size)
+    for _ in range(repeats):
+        for name, model in models.items():
+            start = time.perf_counter()
+            model.train(gradient_steps=n_updates[name], batch_size=model.batch_size)
+            best[name] = min(best[name], (time.perf_counter() - start) / n_updates[name])
+    return best
+
+
+def trunk_seconds(make: Callable[[], nn.Module], batch: int, input_dim: int, dtype: th.dtype | None, repeats: int) -> float:
+    """Best time of a forward + backward pass of a critic trunk."""
+    trunk, x = make(), th.randn(batch, input_dim)
+    best = float("inf")
+    for attempt in range(repeats + 1):
+        start = time.perf_counter()
+        with th.autocast("cpu", dtype=dtype or th.float32, enabled=dtype is not None):
+            out = trunk(x)
+        out.float().sum().backward()
+        if attempt > 0:
+            best = min(best, time.perf_counter() - start)
+    return best
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--e2e-updates", type=int, default=3, help="updates timed in E2E mode (scaled to 60)")
+    parser.add_argument("--skip", nargs="*", default=[], choices=["a", "b", "c", "d"])
+    args = parser.parse_args()
+    th.set_num_threads(args.threads)
+    print(f"cpu: {cpu_features()}; {args.threads} threads; load average {os.getloadavg()[0]:.1f} at start")
+    rep = args.repeats
+    workdir = tempfile.mkdtemp()
+    checkpoint = os.path.join(workdir, "encoder.pt")
+    save_encoder(checkpoint, ImageEncoder((3, 64, 64)))  # weights do not matter for timing
+
+    if "a" not in args.skip:
+        width, batch = [256, 256], 256
+        env = BenchEnv(image=False)
+        models = {
+            "SimplifiedQ": SimplifiedQ("MlpPolicy", env, batch_size=batch, policy_kwargs=dict(net_arch=width), seed=0),
+            "SimplifiedQ-bf16": SimplifiedQ(
+                "MlpPolicy", env, batch_size=batch, policy_kwargs=dict(net_arch=width, mixed_precision="bf16"), seed=0
+            ),
+            "SAC": SAC("MlpPolicy", env, batch_size=batch, policy_kwargs=dict(net_arch=width), seed=0),
+            "CrossQ": CrossQ("MlpPolicy", env, batch_size=batch, policy_kwargs=dict(net_arch=width), seed=0),
+        }
+        models = {name: prepared(model, 3000) for name, model in models.items()}
+        times = seconds_per_update(models, dict.fromkeys(models, 50), rep)
+        rates = " | ".join(f"{name} {1 / t:.0f}" for name, t in times.items())
+        sq = times["SimplifiedQ"]
+        print(
+            f"[a] low-dim (obs 19, act 7), widths 256x256, batch {batch}, updates/s: {rates}; "
+            f"SimplifiedQ/SAC {times['SAC'] / sq:.2f}x, SimplifiedQ/CrossQ {times['CrossQ'] / sq:.2f}x, "
+            f"SimplifiedQ-bf16/SimplifiedQ {sq / times['SimplifiedQ-bf16']:.2f}x"
+        )
+
+    image_env = BenchEnv(image=True)
+
+    def frozen(batch: int, **kwargs) -> SimplifiedQ:
+        return SimplifiedQ(
+            "MultiInputPolicy",
+            image_env,
+            batch_size=batch,
+            buffer_size=5000,
+            policy_kwargs=image_policy_kwargs("frozen", checkpoint, **kwargs),
+            replay_buffer_class=LatentCacheReplayBuffer,
+            seed=0,
+        )
+
+    if "b" not in args.skip:
+        batch = 256
+        models = {
+            "SAC": SAC("MultiInputPolicy", image_env, batch_size=batch, buffer_size=5000, seed=0),
+            "SQ-frozen-cache-256": frozen(batch, actor_arch=(256, 256), critic_arch=(256, 256)),
+            "SQ-frozen-cache-paper": frozen(batch),
+            "SQ-frozen-cache-paper-bf16": frozen(batch, mixed_precision="bf16"),
+        }
+        models = {name: prepared(model, 2000) for name, model in models.items()}
+        n_updates = {"SAC": 10, "SQ-frozen-cache-256": 50, "SQ-frozen-cache-paper": 5, "SQ-frozen-cache-paper-bf16": 10}
+        times = seconds_per_update(models, n_updates, rep)
+        rates = " | ".join(f"{name} {1 / t:.1f}" for name, t in times.items())
+        ratios = ", ".join(f"{name}/SAC {times['SAC'] / t:.1f}x" for name, t in times.items() if name != "SAC")
+        print(f"[b] image, batch {batch}, updates/s: {rates}; {ratios} (SAC: MultiInputPolicy defaults, NatureCNN, 256x256)")
+
+    if "c" not in args.skip or "d" not in args.skip:
+        batch = 512
+        e2e_kwargs = dict(batch_size=batch, buffer_size=5000, seed=0)
+        models = {
+            "frozen-cache": frozen(batch),
+            "frozen-cache-bf16": frozen(batch, mixed_precision="bf16"),
+            "e2e": SimplifiedQ("MultiInputPolicy", image_env, policy_kwargs=image_policy_kwargs("e2e"), **e2e_kwargs),
+            "e2e-bf16": SimplifiedQ(
+                "MultiInputPolicy", image_env, policy_kwargs=image_policy_kwargs("e2e", mixed_precision="bf16"), **e2e_kwargs
+            ),
+        }
+        models = {name: prepared(model, 2000) for name, model in models.items()}
+        n_updates = {"frozen-cache": 60, "frozen-cache-bf16": 60, "e2e": args.e2e_updates, "e2e-bf16": args.e2e_updates}
+        times = seconds_per_update(models, n_updates, max(1, rep - 1))
+        block = {name: 60 * t for name, t in times.items()}
+        print(
+            f"[c] paper block, 60 updates at batch {batch}, actor 64x64 tanh, twin critics 2048x2048 ReLU: "
+            f"frozen + cache {block['frozen-cache']:.1f} s fp32, {block['frozen-cache-bf16']:.1f} s bf16 (target < 5 s); "
+            f"E2E {block['e2e']:.0f} s fp32, {block['e2e-bf16']:.0f} s bf16 (from {args.e2e_updates} updates x 20)"
+        )
+        print(
+            f"[d] bf16 vs fp32 on the paper block: frozen + cache {block['frozen-cache'] / block['frozen-cache-bf16']:.2f}x "
+            f"faster, E2E {block['e2e'] / block['e2e-bf16']:.2f}x faster"
+        )
+
+    if "d" not in args.skip:
+        input_dim = 64 + 13 + 1 + 7
+        for widths, batch in (([2048, 2048], 3 * 512), ([256, 256], 3 * 256)):
+
+            def batched(widths=widths) -> nn.Module:
+                return make_feature_trunk(2, input_dim, widths, nn.ReLU)
+
+            def loop(widths=widths) -> nn.Module:
+                members = nn.ModuleList(
+                    nn.Sequential(nn.Linear(input_dim, widths[0]), nn.ReLU(), nn.Linear(widths[0], widths[1]), nn.ReLU())
+                    for _ in range(2)
+                )
+                return _Stack(members)
+
+            line = []
+            for dtype in (None, th.bfloat16):
+                t_loop = trunk_seconds(loop, batch, input_dim, dtype, rep + 2)
+                t_batched = trunk_seconds(batched, batch, input_dim, dtype, rep + 2)
+                name = "bf16" if dtype is not None else "fp32"
+                line.append(f"{name} loop {t_loop * 1e3:.1f} ms, batched {t_batched * 1e3:.1f} ms ({t_loop / t_batched:.2f}x)")
+            print(f"[d] twin critic trunk {widths[0]}x{widths[1]}, {batch} rows, forward + backward: " + "; ".join(line))
+    print(f"load average {os.getloadavg()[0]:.1f} at the end")
+
+
+class _Stack(nn.Module):
+    """Critics as a Python loop (the reference the batched ensemble is measured against)."""
+
+    def __init__(self, members: nn.ModuleList):
+        super().__init__()
+        self.members = members
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        return th.stack([member(x) for member in self.members])
+
+
+if __name__ == "__main__":
+    main()

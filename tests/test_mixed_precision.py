@@ -1,0 +1,77 @@
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.logger import configure
+
+from sb3_simplified_q import SimplifiedQ
+from sb3_simplified_q.simplified_q.policies import EnsembleLinear
+
+LOSSES = ("critic_loss", "td_loss", "cql_loss", "ntk_loss", "actor_loss", "q_mean")
+
+
+def model(mixed_precision, **kwargs) -> SimplifiedQ:
+    sq = SimplifiedQ(
+        "MlpPolicy",
+        "Pendulum-v1",
+        batch_size=128,
+        policy_kwargs=dict(net_arch=dict(pi=[64, 64], qf=[256, 256]), mixed_precision=mixed_precision),
+        seed=0,
+        **kwargs,
+    )
+    sq.set_logger(configure(None, []))
+    return sq
+
+
+def fill(sq: SimplifiedQ, n: int = 400) -> None:
+    rng = np.random.default_rng(0)
+    obs = rng.standard_normal((n + 1, 3)).astype(np.float32)
+    for t in range(n):
+        action = rng.uniform(-1, 1, (1, 1)).astype(np.float32)
+        done = np.array([t % 50 == 49])
+        sq.replay_buffer.add(obs[t : t + 1], obs[t + 1 : t + 2], action, rng.standard_normal(1), done, [{}])
+
+
+def losses_of_one_step(sq: SimplifiedQ) -> dict[str, float]:
+    th.manual_seed(1)
+    np.random.seed(1)
+    sq.train(gradient_steps=1, batch_size=sq.batch_size)
+    return {key: sq.logger.name_to_value[f"train/{key}"] for key in LOSSES}
+
+
+def test_bf16_losses_close_to_fp32():
+    fp32, bf16 = model(None), model("bf16")
+    bf16.policy.load_state_dict(fp32.policy.state_dict())  # the same parameters: only the arithmetic differs
+    fill(fp32)
+    bf16.replay_buffer = fp32.replay_buffer
+    expected, found = losses_of_one_step(fp32), losses_of_one_step(bf16)
+    # measured: relative differences below 0.3% (bfloat16 keeps 8 bits of mantissa)
+    for key in LOSSES:
+        assert found[key] == pytest.approx(expected[key], rel=1e-2, abs=1e-3), key
+    assert found != expected  # it did run in lower precision
+
+
+def test_bf16_runs_the_mlps_in_bf16_with_fp32_state():
+    sq = model("bf16")
+    fill(sq)
+    dtypes = []
+    for module in (*sq.critic.trunk, *sq.actor.latent_pi):
+        if isinstance(module, (EnsembleLinear, th.nn.Linear)):
+            module.register_forward_hook(lambda m, i, out: dtypes.append(out.dtype))
+    obs = th.randn(4, 3)
+    q, phi = sq.critic.q_and_features(sq.critic.embed(obs), th.zeros(4, 1))
+    sq.actor(obs)
+    assert set(dtypes) == {th.bfloat16}
+    assert q.dtype == phi.dtype == th.float32  # the heads, the losses and what the regularisers see are float32
+    sq.train(gradient_steps=2, batch_size=32)
+    assert all(p.dtype == th.float32 for p in sq.policy.parameters())
+    for optimizer in (sq.actor.optimizer, sq.critic.optimizer):
+        states = optimizer.state_dict()["state"].values()
+        assert states and all(s["exp_avg"].dtype == s["exp_avg_sq"].dtype == th.float32 for s in states)
+
+
+def test_mixed_precision_saved_and_checked(tmp_path):
+    sq = model("bf16")
+    sq.save(tmp_path / "bf16")
+    assert SimplifiedQ.load(tmp_path / "bf16").policy.mixed_precision == "bf16"
+    with pytest.raises(ValueError, match="mixed_precision"):
+        model("fp8")
