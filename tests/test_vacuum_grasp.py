@@ -89,7 +89,8 @@ def test_p_stop_when_leaving(state_env, direction, reasons):
 
 def test_suction_holds_when_sealed_and_drops_when_released(state_env):
     env = state_env.unwrapped
-    state_env.reset(seed=1)
+    state_env.reset(seed=2)
+    assert env.item_face().normal[2] > 0.999  # lying flat
     _move_to(state_env, env.item_face().center + np.array([0, 0, 0.04]), -1.0, 12)
     assert env.seal() == 0.0  # too far above the face
     obs, info = _move_to(state_env, env.item_face().center - np.array([0, 0, 0.003]), -1.0, 10)
@@ -111,7 +112,7 @@ def test_suction_holds_when_sealed_and_drops_when_released(state_env):
 
 def test_partial_seal_when_misaligned(state_env):
     env = state_env.unwrapped
-    state_env.reset(seed=1)
+    state_env.reset(seed=2)
     _move_to(state_env, env.item_face().center - np.array([0, 0, 0.002]), -1.0, 22)
     aligned = env.seal()
     for _ in range(3):  # tilt the cup by about 15 degrees
@@ -137,11 +138,20 @@ def test_reset_item_stay_and_random():
     env.close()
 
 
+def test_items_lie_flat_or_tilted_on_the_pad(state_env):
+    tilts = []
+    for seed in range(8):
+        state_env.reset(seed=seed)
+        tilts.append(np.degrees(np.arccos(state_env.unwrapped.item_face().normal[2])))
+        assert state_env.unwrapped._in_bin(state_env.unwrapped.item_pose()[0])
+    assert min(tilts) < 1.0 and 15.0 < max(tilts) < 35.0
+
+
 def test_demonstrator_succeeds(state_env):
     demonstrator = make_demonstrator(state_env, seed=0)
     assert isinstance(demonstrator, VacuumGraspDemonstrator)
     successes = 0
-    for seed in range(4):
+    for seed in range(6):
         obs, _ = state_env.reset(seed=seed)
         demonstrator.reset()
         total = 0.0
@@ -155,7 +165,7 @@ def test_demonstrator_succeeds(state_env):
         successes += info["is_success"]
         assert truncated or info["p_stop"]
         assert total > 0 or not info["is_success"]
-    assert successes >= 3
+    assert successes >= 4  # 4 of these 6 attempts (it succeeds in about 75% of attempts)
 
 
 @pytest.mark.parametrize(

@@ -53,19 +53,21 @@ class ItemType:
     :param half_size: Half extents of the box, or (radius, half-height) of the cylinder
     :param mass: Mass in kg
     :param solref: Contact softness of the item (MuJoCo ``solref``)
+    :param flat: Fraction of its faces' half extents, around their centres, flat enough for the cup to seal on
     """
 
     shape: str
     half_size: tuple[float, ...]
     mass: float
     solref: tuple[float, float]
+    flat: float
 
 
 ITEM_TYPES: dict[str, ItemType] = {
-    # a flat, soft rice bag
-    "bag": ItemType("box", (0.075, 0.05, 0.018), 0.5, (0.01, 1.0)),
+    # a flat, soft rice bag, pillow-shaped: only the middle of its faces is flat
+    "bag": ItemType("box", (0.075, 0.05, 0.018), 0.5, (0.01, 1.0), 0.5),
     # a taller rigid can (its top face is barely larger than the cup)
-    "can": ItemType("cylinder", (0.036, 0.06), 0.4, (0.005, 1.0)),
+    "can": ItemType("cylinder", (0.036, 0.06), 0.4, (0.005, 1.0), 1.0),
 }
 
 CONTROL_DT = 0.1  # s, 10 Hz
@@ -76,10 +78,12 @@ JOINT_SPEED_LIMIT = np.array([1.2, 1.2, 1.5, 2.0, 2.0, 2.5])  # rad/s
 IK_DAMPING = 0.05
 SERVO_WINDUP = 0.15  # rad: the servo target never runs further than this ahead of the joint
 HOME_QPOS = np.array([0.0, -1.4045, 1.6149, -0.2104, 0.0, 0.0])  # tool at (0.58, 0, 0.35), pointing down
-HOME_NOISE = 0.04  # rad, uniform, per joint
+HOME_NOISE = 0.06  # rad, uniform, per joint
 BIN_CENTER = np.array([0.6, 0.0])
 BIN_INNER_HALF = np.array([0.195, 0.145])
 BIN_WALL_TOP = 0.12
+PAD_HALF = np.array([0.05, 0.04, 0.018])  # the foam pad of the MJCF
+ON_PAD_PROBABILITY = 0.5
 WORKSPACE_LOW = np.array([0.15, -0.45, -0.02])
 WORKSPACE_HIGH = np.array([1.0, 0.45, 0.75])
 LIFT_HEIGHT = 0.2  # m, item centre above the table for a success
@@ -88,7 +92,8 @@ MIN_SINGULAR_VALUE = 0.03  # of the 6x6 tool Jacobian
 JOINT_LIMIT_MARGIN = 0.02  # rad
 CUP_RADIUS = 0.025
 SEAL_GAP = 0.01  # m: the seal fades to 0 over the last 1 cm before the cup touches the face
-HOLD_SEAL = 0.25  # seal quality above which the item counts as held by suction
+HOLD_SEAL = 0.1  # seal quality above which the item counts as held by suction
+SUCTION_EXPONENT = 2.0  # suction force = gain * seal ** exponent: a leak loses the vacuum fast
 PRESSURE_LEAK = 0.08  # pressure reading with the vacuum on and no seal
 PRESSURE_RATE = 0.6  # fraction of the way to the new pressure covered in one control step
 PRESSURE_NOISE = 0.005
@@ -278,6 +283,7 @@ class VacuumGraspEnv(gym.Env):
         self._is_static_geom = np.isin(m.geom_bodyid, [0, m.body("bin").id])  # table and bin
         self._item_bodies = [m.body(f"item{i}").id for i in range(self.n_items)]
         self._item_qpos = [m.jnt_qposadr[m.joint(f"item{i}_free").id] for i in range(self.n_items)]
+        self._pad_qpos = m.jnt_qposadr[m.joint("padding_free").id]
         self._jacp = np.zeros((3, m.nv))
         self._jacr = np.zeros((3, m.nv))
 
@@ -318,11 +324,12 @@ class VacuumGraspEnv(gym.Env):
         alignment (full up to a third of ``seal_tolerance``, none beyond it) and its closeness (1 cm gap).
         """
         face = self.item_face(i)
+        flat = self.item.flat * face.half
         if self.item.shape == "box":
-            margins = face.half - np.abs(face.tool_offset)
+            margins = flat - np.abs(face.tool_offset)
             overlap = _ramp(margins[0], -CUP_RADIUS, CUP_RADIUS) * _ramp(margins[1], -CUP_RADIUS, CUP_RADIUS)
         else:
-            overlap = _ramp(face.half[0] - float(np.hypot(*face.tool_offset)), -CUP_RADIUS, CUP_RADIUS)
+            overlap = _ramp(flat[0] - float(np.hypot(*face.tool_offset)), -CUP_RADIUS, CUP_RADIUS)
         alignment = _ramp(face.tilt, self.seal_tolerance, self.seal_tolerance / 3)
         closeness = _ramp(face.tool_height, SEAL_GAP, 0.0)
         return overlap * alignment * closeness
@@ -335,13 +342,14 @@ class VacuumGraspEnv(gym.Env):
     # ------------------------------------------------------------------ gym
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict[str, np.ndarray], dict]:
         super().reset(seed=seed)
-        items_kept = [self.item_pose(i) for i in range(self.n_items)] if self._has_reset else []
+        loose = [*self._item_qpos, self._pad_qpos]
+        kept = [self.data.qpos[adr : adr + 7].copy() for adr in loose]
         keep = (
             seed is None
             and self.reset_item == "stay"
             and self._has_reset
             and not self._last_success
-            and all(self._in_bin(pos) for pos, _ in items_kept)
+            and all(self._in_bin(pose[:3]) for pose in kept)
         )
         d = self.data
         mujoco.mj_resetData(self.model, d)
@@ -349,13 +357,12 @@ class VacuumGraspEnv(gym.Env):
         d.qpos[self._arm_qpos] = home
         d.act[:6] = home
         if keep:
-            for i, (pos, quat) in enumerate(items_kept):
-                adr = self._item_qpos[i]
-                d.qpos[adr : adr + 3], d.qpos[adr + 3 : adr + 7] = pos, quat
+            for adr, pose in zip(loose, kept):
+                d.qpos[adr : adr + 7] = pose
         else:
             self._drop_items()
         d.ctrl[:] = 0.0
-        mujoco.mj_step(self.model, d, nstep=round(0.3 / self.model.opt.timestep))  # let the items settle
+        mujoco.mj_step(self.model, d, nstep=round(0.5 / self.model.opt.timestep))  # let the items settle
         d.act[:6] = d.qpos[self._arm_qpos]
         mujoco.mj_forward(self.model, d)
         self._pressure = 0.0
@@ -365,21 +372,42 @@ class VacuumGraspEnv(gym.Env):
         return self._get_obs(), self._info(False, "", 0.0, [self.seal(i) for i in range(self.n_items)])
 
     def _drop_items(self) -> None:
-        """Place the items at random, non-overlapping places in the bin, with random yaw, just above the floor."""
-        radius = float(np.hypot(*self.item.half_size[:2])) if self.item.shape == "box" else self.item.half_size[0]
-        low_margin = self.item.half_size[0] if self.item.shape == "cylinder" else min(self.item.half_size[:2])
-        rest_height = 0.01 + (self.item.half_size[2] if self.item.shape == "box" else self.item.half_size[1])
-        placed: list[np.ndarray] = []
+        """
+        Drop the pad and the items at random places in the bin with random yaw: each item lands on the pad's edge
+        with probability ``ON_PAD_PROBABILITY`` (and lies tilted), else away from the pad and the other items.
+        """
+        half = self._item_half
+        margin = half[0] if self.item.shape == "cylinder" else min(half[:2])
+        clearance = (float(np.hypot(*half[:2])) if self.item.shape == "box" else half[0]) + PAD_HALF[0]
+        rest_height = 0.012 + (half[2] if self.item.shape == "box" else half[1])
+        pad_xy = self._random_xy(min(PAD_HALF[:2]), [], 0.0)
+        self._place(self._pad_qpos, pad_xy, 0.012 + PAD_HALF[2])
+        placed = [pad_xy]
         for i in range(self.n_items):
-            for _ in range(50):
-                xy = BIN_CENTER + self.np_random.uniform(-1, 1, size=2) * (BIN_INNER_HALF - low_margin - 0.01)
-                if all(np.linalg.norm(xy - other) > 1.6 * radius for other in placed):
-                    break
+            if self.np_random.random() < ON_PAD_PROBABILITY:
+                angle = self.np_random.uniform(-np.pi, np.pi)
+                xy = pad_xy + self.np_random.uniform(0.05, 0.08) * np.array([np.cos(angle), np.sin(angle)])
+                xy = np.clip(xy, BIN_CENTER - BIN_INNER_HALF + margin, BIN_CENTER + BIN_INNER_HALF - margin)
+                height = rest_height + 2 * PAD_HALF[2] + 0.01 + 0.05 * i
+            else:
+                xy, height = self._random_xy(margin, placed, clearance), rest_height + 0.05 * i
+            self._place(self._item_qpos[i], xy, height)
             placed.append(xy)
-            yaw = self.np_random.uniform(-np.pi, np.pi)
-            adr = self._item_qpos[i]
-            self.data.qpos[adr : adr + 3] = [*xy, rest_height + 0.005 + 0.06 * i]
-            self.data.qpos[adr + 3 : adr + 7] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+
+    def _random_xy(self, margin: float, others: list[np.ndarray], clearance: float) -> np.ndarray:
+        """A random place in the bin ``margin`` from its walls and, if it can, ``clearance`` from ``others``."""
+        limit = BIN_INNER_HALF - margin - 0.005
+        for _ in range(50):
+            xy = BIN_CENTER + self.np_random.uniform(-1, 1, size=2) * limit
+            if all(np.linalg.norm(xy - other) > clearance for other in others):
+                break
+        return xy
+
+    def _place(self, adr: int, xy: np.ndarray, height: float) -> None:
+        """Put the free joint at qpos address ``adr`` at ``xy`` and ``height``, with a random yaw."""
+        yaw = self.np_random.uniform(-np.pi, np.pi)
+        self.data.qpos[adr : adr + 3] = [*xy, height]
+        self.data.qpos[adr + 3 : adr + 7] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
 
     def _in_bin(self, pos: np.ndarray) -> bool:
         return bool(np.all(np.abs(pos[:2] - BIN_CENTER) < BIN_INNER_HALF) and pos[2] < BIN_WALL_TOP)
@@ -392,7 +420,8 @@ class VacuumGraspEnv(gym.Env):
         d.ctrl[:6] = self._joint_velocity(twist)
         max_force = 0.0
         for _ in range(SEAL_UPDATES):
-            d.ctrl[self._suction] = max(self.seal(i) for i in range(self.n_items)) if self._vacuum_on else 0.0
+            seal = max(self.seal(i) for i in range(self.n_items)) if self._vacuum_on else 0.0
+            d.ctrl[self._suction] = seal**SUCTION_EXPONENT
             mujoco.mj_step(self.model, d, nstep=self._substeps)
             q = d.qpos[self._arm_qpos]
             d.act[:6] = np.clip(d.act[:6], q - SERVO_WINDUP, q + SERVO_WINDUP)
@@ -546,7 +575,7 @@ class OperatorSkill:
 
 
 OPERATOR_SKILLS: dict[str, OperatorSkill] = {
-    "ph": OperatorSkill((0, 1), 0.08, 0.15, 0.05, (2.0, 3.5), (0.05, 0.15), 0.05),
+    "ph": OperatorSkill((0, 2), 0.1, 0.15, 0.05, (2.0, 3.5), (0.04, 0.16), 0.08),
     "mh": OperatorSkill((1, 3), 0.18, 0.35, 0.1, (1.5, 4.5), (0.03, 0.2), 0.1),
 }
 DESCENT_SPEED = 0.1  # m/s along the face normal, slowing down near the face

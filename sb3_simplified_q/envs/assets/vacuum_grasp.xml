@@ -6,7 +6,8 @@ capsules and cylinders: base yaw, shoulder pitch, elbow pitch, wrist pitch, wris
 not collide with each other (contype 1 / conaffinity 2); they collide with the bin, the table and the items
 (contype 2 / conaffinity 3). Each joint is driven by an integrated-velocity servo, so a joint velocity command
 is held as a position target. The suction cup is an `adhesion` actuator on the cup body; the cup geom has a 1 cm
-margin and gap, so it attracts an item within 1 cm without touching it. The items are added by the env.
+margin and gap, so it attracts an item within 1 cm without touching it. The items are added by the env; a loose
+foam pad lies in the bin with them.
 -->
 <mujoco model="vacuum_grasp">
   <compiler angle="radian" autolimits="true"/>
@@ -59,6 +60,12 @@ margin and gap, so it attracts an item within 1 cm without touching it. The item
       <geom name="bin_wall_xp" class="static" type="box" pos="0.205 0 0.065" size="0.005 0.16 0.055" material="bin"/>
       <geom name="bin_wall_yn" class="static" type="box" pos="0 -0.155 0.065" size="0.21 0.005 0.055" material="bin"/>
       <geom name="bin_wall_yp" class="static" type="box" pos="0 0.155 0.065" size="0.21 0.005 0.055" material="bin"/>
+    </body>
+
+    <!-- a loose foam pad in the bin: items dropped on it lie tilted -->
+    <body name="padding" pos="0.6 0 0.03">
+      <freejoint name="padding_free"/>
+      <geom name="padding" class="static" type="box" size="0.05 0.04 0.018" mass="0.3" rgba="0.62 0.6 0.52 1" solref="0.02 1"/>
     </body>
 
     <!-- third-person camera for render_mode="rgb_array" -->
