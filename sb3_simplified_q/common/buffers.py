@@ -264,7 +264,7 @@ class _DemoBufferMixin:
     def reset(self) -> None:
         """Empty both stores."""
         self.demo = self._new_store(self.demo_buffer_size, 1, preallocate=False)
-        self.online = self._new_store(self.buffer_size, self.n_envs, preallocate=True)
+        self.online = self._new_store(self.buffer_size, self.n_envs, preallocate=False)
         self.n_self_imitated = 0
 
     def demo_size(self) -> int:
