@@ -162,7 +162,7 @@ def sample_params(
     if algo == "simplified_q":
         sampled["ntk_coef"] = trial.suggest_float("ntk_coef", 0.01, 1.0, log=True)
     if algo == "dr3":
-        sampled["dr3_coef"] = trial.suggest_float("dr3_coef", 0.003, 0.3, log=True)
+        sampled["dr3_coef"] = trial.suggest_float("dr3_coef", 1e-4, 0.03, log=True)
     if algo in TARGET_NETWORK_ALGOS:
         sampled["tau"] = trial.suggest_float("tau", 0.001, 0.05, log=True)
     return convert_params(sampled)

@@ -28,7 +28,7 @@ VacuumGrasp-v0: &vacuum
   cql_alpha: 1.0
   cql_mode: weighted
   tau: 0.005
-  dr3_coef: 0.03
+  dr3_coef: 0.001                 # as the DR3 class (DR3 paper's value for CQL)
   stats_window_size: 10           # rollout/success_rate and rollout/p_stop_rate over the last 10 episodes
   replay_buffer_class: DictDemoReplayBuffer
   replay_buffer_kwargs: "dict(demo_ratio=0.5, self_imitation=True, augment_offline=True)"

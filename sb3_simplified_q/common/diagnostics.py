@@ -164,3 +164,26 @@ def action_histograms(
     clipped = np.clip(actions, low, high)
     counts = np.stack([np.histogram(column, bins=edges)[0] for column in clipped.T]).astype(np.float64)
     return counts / len(actions), edges
+
+
+def probe(model: Any, observations: Any, actions: th.Tensor) -> dict[str, np.ndarray]:
+    """
+    The arrays behind the paper's figures, on fixed state-action pairs: the clipped feature dot matrix of the first
+    critic, the ensemble-minimum Q-values, and the deterministic actions of the policy (a model without critic,
+    such as BC, gives the policy actions only).
+
+    :param model: A model of the package (``critic`` and ``actor``, or ``policy.actor``)
+    :param observations: Observations as the replay buffer gives them
+    :param actions: Actions in [-1, 1]
+    :return: ``feature_dots`` ``(B, B)``, ``q_values`` ``(B,)``, ``policy_actions`` and ``data_actions`` ``(B, action_dim)``
+    """
+    actor = model.policy.actor
+    with _eval_mode(actor):
+        policy_actions = actor(observations, deterministic=True)
+    arrays = {"policy_actions": policy_actions.cpu().numpy(), "data_actions": actions.cpu().numpy()}
+    critic = getattr(model, "critic", None)
+    if critic is not None:
+        q_values, phi = critic_outputs(critic, observations, actions)
+        arrays["feature_dots"] = feature_dot_matrix(phi[0], phi[0]).cpu().numpy()
+        arrays["q_values"] = q_values.min(dim=0).values.cpu().numpy()
+    return arrays

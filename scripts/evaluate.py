@@ -1,0 +1,142 @@
+"""
+Evaluate a saved model: success rate over N rollouts of a registered env.
+
+Example::
+
+    python scripts/evaluate.py --algo simplified_q --model logs/sq_lift.zip --env RobomimicLift-v0 --n 50
+    python scripts/evaluate.py --algo bc --model bc_can.zip --env RobomimicCan-v0 --env-kwargs horizon=mh
+
+Aggregate runs over seeds (run folders with ``summary.json``, sweep folders or results tables): interquartile mean
+(IQM) of the success and P-stop rates with 95% stratified bootstrap confidence intervals, and the probability of
+improvement of one algorithm over another (rliable), as a table and a JSON file. ``--reevaluate`` rolls out every
+run's saved model again over ``--n`` attempts (runs without rates are always evaluated)::
+
+    python scripts/evaluate.py --runs sweeps/grasp_state --compare simplified_q:dr3 --out sweeps/grasp_state/eval.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+import gymnasium as gym
+
+import sb3_simplified_q.envs  # noqa: F401  (registers the envs)
+from sb3_simplified_q import ALGOS
+from sb3_simplified_q.common.aggregation import aggregate_scores, probability_of_improvement
+from sb3_simplified_q.common.evaluation import evaluate_policy_success
+from sb3_simplified_q.common.results import read_runs, score_matrices
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from collect_demos import parse_env_kwargs
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--algo", choices=sorted(ALGOS), help="Algorithm the model was trained with")
+    parser.add_argument("--model", help="Saved model (.zip)")
+    parser.add_argument("--env", help="Registered env id, e.g. RobomimicLift-v0")
+    parser.add_argument("--n", type=int, default=50, help="Number of rollouts")
+    parser.add_argument("--seed", type=int, default=0, help="Seed of the first rollout (rollout k uses seed + k)")
+    parser.add_argument("--stochastic", action="store_true", help="Sample actions instead of the deterministic ones")
+    parser.add_argument("--env-kwargs", nargs="*", default=[], metavar="KEY=VALUE", help="Keyword arguments of gym.make")
+    parser.add_argument("--runs", nargs="*", default=[], help="Aggregate these runs (folders or results tables)")
+    parser.add_argument("--reevaluate", action="store_true", help="Roll out every run's model again (with --runs)")
+    parser.add_argument("--compare", nargs="*", default=None, metavar="A:B", help="Probability that A improves on B")
+    parser.add_argument("--reps", type=int, default=2000, help="Bootstrap resamples of the confidence intervals")
+    parser.add_argument("--out", help="JSON file of the aggregate (with --runs)")
+    args = parser.parse_args(argv)
+    if args.runs:
+        return aggregate(args)
+    if not (args.algo and args.model and args.env):
+        parser.error("give --algo, --model and --env (one model), or --runs (aggregate over seeds)")
+    env_kwargs = parse_env_kwargs(args.env_kwargs)
+    results = evaluate_model(args.algo, args.model, args.env, env_kwargs, args.n, not args.stochastic, args.seed)
+    print(
+        f"{args.env} {env_kwargs or ''} {args.algo} {args.model}: success rate {results['success_rate']:.1%} "
+        f"over {args.n} rollouts, P-stop rate {results['p_stop_rate']:.1%}, mean return {results['mean_return']:.3f}, "
+        f"mean length {results['mean_length']:.1f}"
+    )
+    return results
+
+
+def evaluate_model(
+    algo: str, model_path: str, env_id: str, env_kwargs: dict[str, Any], n: int, deterministic: bool, seed: int
+) -> dict[str, Any]:
+    """Load a saved model and roll it out ``n`` times (see ``evaluate_policy_success``)."""
+    model = ALGOS[algo].load(model_path, device="cpu")
+    env = gym.make(env_id, **env_kwargs)
+    try:
+        return evaluate_policy_success(model, env, n_episodes=n, deterministic=deterministic, seed=seed)
+    finally:
+        env.close()
+
+
+def _interval(stats: dict[str, Any], key: str) -> str:
+    low, high = stats[f"{key}_ci"]
+    return f"{stats[key]:.3f} [{low:.3f}, {high:.3f}]"
+
+
+def aggregate(args: argparse.Namespace) -> dict[str, Any]:
+    """IQM and CIs of the success and P-stop rates per algorithm, and probabilities of improvement, over runs."""
+    runs = read_runs(args.runs)
+    for run in runs:
+        if args.reevaluate or run.get("success_rate") in (None, ""):
+            if not run.get("model") or not os.path.isfile(run["model"]):
+                raise FileNotFoundError(f"Run {run['run_dir']} has no saved model to evaluate")
+            results = evaluate_model(run["algo"], run["model"], run["env_id"], {}, args.n, not args.stochastic, args.seed)
+            run.update(success_rate=results["success_rate"], p_stop_rate=results["p_stop_rate"], eval_episodes=args.n)
+    success, envs = score_matrices(runs, "success_rate")
+    p_stop, _ = score_matrices(runs, "p_stop_rate")
+    algos = sorted(success)
+    if args.compare is None:
+        pairs = list(itertools.permutations(algos, 2))
+    else:
+        pairs = [tuple(spec.split(":")) for spec in args.compare]
+        if any(len(pair) != 2 for pair in pairs):
+            raise ValueError(f"--compare takes A:B pairs, got {args.compare}")
+    safety = {algo: -scores for algo, scores in p_stop.items()}
+    report: dict[str, Any] = {
+        "envs": envs,
+        "success_rate": aggregate_scores(success, reps=args.reps, seed=args.seed),
+        "p_stop_rate": aggregate_scores(p_stop, reps=args.reps, seed=args.seed),
+        "probability_of_improvement": {
+            "success_rate": probability_of_improvement(success, pairs, reps=args.reps, seed=args.seed),
+            # lower is better: the probability that A P-stops less often than B
+            "p_stop_rate": probability_of_improvement(safety, pairs, reps=args.reps, seed=args.seed),
+        },
+        "runs": runs,
+    }
+    print(f"Envs: {', '.join(envs)} (IQM over runs and envs, 95% stratified bootstrap CI)")
+    print("| algorithm | runs | success rate | P-stop rate |")
+    print("| --- | --- | --- | --- |")
+    for algo in algos:
+        stats = report["success_rate"][algo]
+        print(f"| {algo} | {stats['n_runs']} | {_interval(stats, 'iqm')} | {_interval(report['p_stop_rate'][algo], 'iqm')} |")
+    if pairs:
+        print("| comparison | P(higher success rate) | P(lower P-stop rate) |")
+        print("| --- | --- | --- |")
+        for key, stats in report["probability_of_improvement"]["success_rate"].items():
+            safer = report["probability_of_improvement"]["p_stop_rate"][key]
+            print(
+                f"| {key} | {stats['probability']:.3f} [{stats['ci'][0]:.3f}, {stats['ci'][1]:.3f}] | "
+                f"{safer['probability']:.3f} [{safer['ci'][0]:.3f}, {safer['ci'][1]:.3f}] |"
+            )
+    if args.out:
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out, "w") as file:
+            json.dump(report, file, indent=2, default=str)
+        print(f"Wrote {args.out}")
+    return report
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,231 @@
+"""
+The main job (``make run``): Simplified Q, offline then online, on ``VacuumGrasp-v0`` (wrist-camera images) at CPU scale.
+
+1. records 50 scripted demos into ``demos/VacuumGrasp-v0_50.hdf5`` unless the file is there;
+2. trains Simplified Q offline on them, then online for a number of attempts, with a progress bar and atomic
+   checkpoints (``--resume`` continues an interrupted run from the newest one);
+3. evaluates the final policy over 50 attempts (deterministic actions, seeds unseen in training);
+4. writes a results folder: ``model.zip`` (and ``model_offline.zip``), ``config.json``, ``episodes.csv``,
+   ``progress.csv``, ``learning_curve.png``, the diagnostic figures and ``summary.json`` (success and P-stop
+   rates, wall times).
+
+The defaults below finish in about 20 minutes on 2 CPU cores; every one can be changed on the command line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.monitor import Monitor
+from torch import nn
+
+import sb3_simplified_q
+from sb3_simplified_q import SimplifiedQ
+from sb3_simplified_q.common.callbacks import (
+    AtomicCheckpointCallback,
+    CriticDiagnosticsCallback,
+    EpisodeLogCallback,
+    ProgressBarCallback,
+    read_episode_log,
+    resume_from,
+)
+from sb3_simplified_q.common.diagnostics import sample_state_actions
+from sb3_simplified_q.common.evaluation import evaluate_policy_success
+from sb3_simplified_q.common.plotting import diagnostic_figures, learning_curves_from_logs
+from sb3_simplified_q.envs import ensure_demos
+
+ENV_ID = "VacuumGrasp-v0"
+EPISODE_STEPS = 60
+#: Evaluation attempt k is reset with EVAL_SEED + k: seeds the training attempts do not use
+EVAL_SEED = 1_000_000
+#: CPU-scale hyperparameters of Simplified Q (the paper's are in zoo_configs/simplified_q.yml)
+CPU_HYPERPARAMS: dict[str, Any] = {
+    "learning_rate": 3e-4,
+    "online_learning_rate": 3e-4,  # the paper's online rate for an encoder trained end to end
+    "batch_size": 128,  # 64 demo + 64 online transitions online
+    "buffer_size": 10_000,  # more than the online attempts need (checkpoints pickle the whole store)
+    "train_freq": (1, "episode"),
+    "gradient_steps": 20,
+    "n_steps": 3,
+    "ent_coef": "auto_0.01",  # SAC's initial 1.0 decays too slowly in a short run: its exploration P-stops the arm
+    "gamma": 0.99,
+    "cql_alpha": 1.0,
+    "ntk_coef": 0.2,
+    "stats_window_size": 10,
+    "policy_kwargs": {
+        "net_arch": {"pi": [64, 64], "qf": [256, 256]},
+        "activation_fn": nn.Tanh,
+        "critic_activation_fn": nn.ReLU,
+    },
+}
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", default="results/main_job", help="Results folder")
+    parser.add_argument("--demos", default=f"demos/{ENV_ID}_50.hdf5", help="Demo file (recorded when missing)")
+    parser.add_argument("--n-demos", type=int, default=50, help="Number of demos to record when the file is missing")
+    parser.add_argument("--offline-steps", type=int, default=1200, help="Gradient steps of the offline phase")
+    parser.add_argument("--episodes", type=int, default=40, help="Online attempts (60 steps each at most)")
+    parser.add_argument("--eval-episodes", type=int, default=50, help="Evaluation attempts of the final policy")
+    parser.add_argument("--seed", type=int, default=0, help="Seed of the run")
+    parser.add_argument("--checkpoint-freq", type=int, default=600, help="Training steps between two checkpoints")
+    parser.add_argument("--resume", action="store_true", help="Continue from the newest checkpoint in --out")
+    parser.add_argument("--threads", type=int, default=0, help="PyTorch threads (0: PyTorch's default)")
+    parser.add_argument("--no-progress", action="store_true", help="Hide the progress bar")
+    return parser.parse_args(argv)
+
+
+def make_env(seed: int) -> gym.Env:
+    env = Monitor(gym.make(ENV_ID))
+    env.reset(seed=seed)
+    return env
+
+
+def train(args: argparse.Namespace, out: str) -> tuple[SimplifiedQ, dict[str, float]]:
+    """Offline then online training; the model after the offline phase is saved as ``model_offline.zip``."""
+    checkpoints = os.path.join(out, "checkpoints")
+    env = make_env(args.seed)
+    if args.resume and os.path.isdir(checkpoints):
+        model = resume_from(checkpoints, env=env)
+        print(f"Resumed from {checkpoints}: {model._offline_steps_done} offline steps, {model.num_timesteps} env steps")
+    else:
+        model = SimplifiedQ(
+            "MultiInputPolicy",
+            env,
+            demos=os.path.abspath(args.demos),  # the saved models find their demos from any folder
+            offline_gradient_steps=args.offline_steps,
+            seed=args.seed,
+            **CPU_HYPERPARAMS,
+        )
+    model.set_logger(configure(out, ["csv"]))
+    callbacks = [
+        EpisodeLogCallback(os.path.join(out, "episodes.csv")),
+        CriticDiagnosticsCallback(freq=250, n_pairs=256),
+        AtomicCheckpointCallback(args.checkpoint_freq, checkpoints),
+    ]
+    if not args.no_progress:
+        callbacks.insert(0, ProgressBarCallback())
+    times = {}
+    start = time.time()
+    remaining_offline = model.offline_gradient_steps - model._offline_steps_done
+    if remaining_offline > 0:
+        model.learn_offline(remaining_offline, callback=callbacks, log_interval=250)
+    offline_path = os.path.join(out, "model_offline.zip")
+    if not os.path.exists(offline_path):
+        model.save(offline_path)
+    times["offline_s"] = time.time() - start
+    start = time.time()
+    total_timesteps = args.episodes * EPISODE_STEPS
+    if model.num_timesteps < total_timesteps:
+        resumed = model.num_timesteps > 0
+        model.learn(total_timesteps - model.num_timesteps, callback=callbacks, reset_num_timesteps=not resumed)
+    times["online_s"] = time.time() - start
+    model.save(os.path.join(out, "model.zip"))
+    env.close()
+    return model, times
+
+
+def figures(model: SimplifiedQ, out: str) -> list[str]:
+    """The learning curve and, on 512 stored state-action pairs, the diagnostics after the offline and online phases."""
+    rows = read_episode_log(os.path.join(out, "episodes.csv"))
+    block = 10 if len(rows) >= 10 else 1  # the paper's rate per 10 episodes, unless the run is shorter
+    paths = [learning_curves_from_logs({"Simplified Q": [rows]}, os.path.join(out, "learning_curve.png"), block)]
+    observations, actions = sample_state_actions(model.replay_buffer, n=512, seed=0)
+    offline_model = SimplifiedQ.load(os.path.join(out, "model_offline.zip"), device=model.device)
+    models = {"after offline": offline_model, "after online": model}
+    return paths + diagnostic_figures(models, observations, actions, out)
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    args = parse_args(argv)
+    if args.threads > 0:
+        th.set_num_threads(args.threads)
+    out = os.path.abspath(args.out)
+    os.makedirs(out, exist_ok=True)
+    start = time.time()
+    load_start = os.getloadavg()[0]
+
+    demo_start = time.time()
+    ensure_demos(args.demos, ENV_ID, n=args.n_demos, seed=0)
+    demo_s = time.time() - demo_start
+
+    config = {"env_id": ENV_ID, "algo": "simplified_q", **vars(args), **CPU_HYPERPARAMS}
+    config["policy_kwargs"] = {
+        key: getattr(value, "__name__", value) for key, value in CPU_HYPERPARAMS["policy_kwargs"].items()
+    }
+    with open(os.path.join(out, "config.json"), "w") as file:
+        json.dump(config, file, indent=2, default=str)
+
+    model, times = train(args, out)
+
+    eval_start = time.time()
+    eval_env = gym.make(ENV_ID)
+    try:
+        results = evaluate_policy_success(model, eval_env, n_episodes=args.eval_episodes, seed=EVAL_SEED)
+    finally:
+        eval_env.close()
+    eval_s = time.time() - eval_start
+    paths = figures(model, out)
+
+    rows = read_episode_log(os.path.join(out, "episodes.csv"))
+    last = rows[-10:]
+    summary = {
+        "env_id": ENV_ID,
+        "algo": "simplified_q",
+        "seed": args.seed,
+        "success_rate": results["success_rate"],
+        "p_stop_rate": results["p_stop_rate"],
+        "mean_return": results["mean_return"],
+        "eval_episodes": args.eval_episodes,
+        "offline_gradient_steps": int(model._offline_steps_done),
+        "online_episodes": len(rows),
+        "online_timesteps": int(model.num_timesteps),
+        "gradient_steps": int(model._n_updates),
+        "train_success_rate_last_10": float(np.mean([row["success"] for row in last])) if last else None,
+        "train_p_stop_rate_last_10": float(np.mean([row["p_stop"] for row in last])) if last else None,
+        "self_imitated_episodes": int(getattr(model.replay_buffer, "n_self_imitated", 0)),
+        "wall_time_s": time.time() - start,
+        "demo_s": demo_s,
+        **times,
+        "eval_s": eval_s,
+        "machine": {
+            "cpus": os.cpu_count(),
+            "torch_threads": th.get_num_threads(),
+            "load_average_start": load_start,
+            "load_average_end": os.getloadavg()[0],
+            "python": platform.python_version(),
+            "torch": th.__version__,
+            "sb3_simplified_q": sb3_simplified_q.__version__,
+        },
+    }
+    summary_path = os.path.join(out, "summary.json")
+    with open(summary_path, "w") as file:
+        json.dump(summary, file, indent=2)
+    print(
+        f"\nSimplified Q on {ENV_ID}: success rate {summary['success_rate']:.0%}, P-stop rate {summary['p_stop_rate']:.0%} "
+        f"over {args.eval_episodes} attempts; wall time {summary['wall_time_s'] / 60:.1f} min"
+    )
+    print(f"Results in {out}:")
+    for name in ("summary.json", "config.json", "model.zip", "model_offline.zip", "episodes.csv", "progress.csv"):
+        print(f"  {os.path.join(out, name)}")
+    for path in paths:
+        print(f"  {path}")
+    return summary
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

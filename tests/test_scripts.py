@@ -1,0 +1,194 @@
+import csv
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from sb3_simplified_q import SimplifiedQ
+from sb3_simplified_q.common.callbacks import EPISODE_LOG_FIELDS
+from sb3_simplified_q.common.datasets import record_episodes
+from sb3_simplified_q.common.results import read_runs, write_summary, write_table
+from sb3_simplified_q.envs import ensure_demos
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def load_script(name):
+    spec = importlib.util.spec_from_file_location(f"script_{name}", os.path.join(REPO, "scripts", f"{name}.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def fake_sweep(tmp_path_factory):
+    """A sweep of 2 algorithms x 2 envs x 3 seeds: 'good' succeeds more and P-stops less than 'bad'."""
+    root = tmp_path_factory.mktemp("sweep")
+    rng = np.random.default_rng(0)
+    rows = []
+    for algo, p_success, p_stop in (("good", 0.8, 0.05), ("bad", 0.2, 0.4)):
+        for env_id in ("EnvA-v0", "EnvB-v0"):
+            for seed in range(3):
+                run_dir = root / "runs" / algo / env_id / f"seed_{seed}"
+                os.makedirs(run_dir)
+                with open(run_dir / "episodes.csv", "w", newline="") as file:
+                    writer = csv.DictWriter(file, fieldnames=EPISODE_LOG_FIELDS)
+                    writer.writeheader()
+                    for episode in range(30 + 5 * seed):  # runs of different lengths
+                        success = rng.random() < p_success
+                        writer.writerow(
+                            {
+                                "episode": episode,
+                                "timesteps": 60 * (episode + 1),
+                                "success": success,
+                                "p_stop": (not success) and rng.random() < p_stop,
+                                "return": 10.0 * success,
+                                "length": 60,
+                                "time": episode,
+                            }
+                        )
+                row = {
+                    "algo": algo,
+                    "env_id": env_id,
+                    "seed": seed,
+                    "success_rate": float(np.clip(p_success + rng.normal(0, 0.05), 0, 1)),
+                    "p_stop_rate": float(np.clip(p_stop + rng.normal(0, 0.03), 0, 1)),
+                    "episodes": "episodes.csv",
+                    "status": "ok",
+                }
+                write_summary(str(run_dir), row)
+                rows.append({**row, "run_dir": str(run_dir)})
+    write_table(rows, str(root))
+    return root
+
+
+def test_results_table_round_trip(fake_sweep):
+    from_json = read_runs([str(fake_sweep)])
+    from_csv = read_runs([str(fake_sweep / "results.csv")])
+    from_dirs = read_runs([str(fake_sweep / "runs" / "good" / "EnvA-v0" / "seed_0")])
+    assert len(from_json) == len(from_csv) == 12 and len(from_dirs) == 1
+    assert from_csv[0]["seed"] == 0 and isinstance(from_csv[0]["success_rate"], float)
+    assert from_csv[0]["episodes"] == os.path.join(from_csv[0]["run_dir"], "episodes.csv")
+    assert from_dirs[0] == from_json[0]
+
+
+def test_evaluate_aggregates_over_seeds(fake_sweep, tmp_path, capsys):
+    out = tmp_path / "eval.json"
+    report = load_script("evaluate").main(["--runs", str(fake_sweep), "--reps", "300", "--out", str(out)])
+    assert json.loads(out.read_text())["envs"] == ["EnvA-v0", "EnvB-v0"]
+    good, bad = report["success_rate"]["good"], report["success_rate"]["bad"]
+    assert good["n_runs"] == 3 and good["n_tasks"] == 2
+    assert good["iqm_ci"][0] <= good["iqm"] <= good["iqm_ci"][1] and bad["iqm"] < good["iqm_ci"][0]
+    improvement = report["probability_of_improvement"]
+    assert improvement["success_rate"]["good > bad"]["probability"] == 1.0
+    assert improvement["p_stop_rate"]["good > bad"]["probability"] == 1.0  # good P-stops less
+    assert improvement["success_rate"]["bad > good"]["probability"] == 0.0
+    table = capsys.readouterr().out
+    assert "| good | 3 |" in table and "| good > bad | 1.000" in table
+
+
+def test_evaluate_one_model_and_plot_diagnostics(tmp_path):
+    env = gym.make("Pendulum-v1", max_episode_steps=20)
+    demos, _ = record_episodes(env, lambda obs: np.array([0.5], dtype=np.float32), 2, only_success=False)
+    model = SimplifiedQ("MlpPolicy", env, demos=demos, batch_size=16, gradient_steps=2, policy_kwargs=dict(net_arch=[16]))
+    model.learn_offline(5)
+    model.save(tmp_path / "offline.zip")
+    model.learn(40)
+    model.save(tmp_path / "online.zip")
+    model.save_replay_buffer(tmp_path / "buffer.pkl")
+
+    results = load_script("evaluate").main(
+        ["--algo", "simplified_q", "--model", str(tmp_path / "online.zip"), "--env", "Pendulum-v1", "--n", "2"]
+    )
+    assert results["n_episodes"] == 2 and results["success_rate"] == 0.0
+
+    models = [f"after offline={tmp_path / 'offline.zip'}", f"after online={tmp_path / 'online.zip'}"]
+    argv = ["--models", *models, "--replay-buffer", str(tmp_path / "buffer.pkl"), "--n-pairs", "32", "--out", str(tmp_path)]
+    paths = load_script("plot").main(argv)
+    assert sorted(os.path.basename(path) for path in paths) == ["actions.png", "feature_dots.png", "q_values.png"]
+    assert all(os.path.getsize(path) > 1000 for path in paths)
+
+
+def test_plot_learning_curves(fake_sweep, tmp_path):
+    paths = load_script("plot").main(["--runs", str(fake_sweep), "--out", str(tmp_path), "--reps", "200"])
+    assert paths == [str(tmp_path / "learning_curves.png")] and os.path.getsize(paths[0]) > 1000
+    with pytest.raises(SystemExit):
+        load_script("plot").main([])
+
+
+SWEEP_SET = [
+    "n_timesteps=60",
+    "offline_gradient_steps=5",
+    "batch_size=16",
+    "gradient_steps=2",
+    "policy_kwargs=\"'dict(net_arch=[16])'\"",
+    "n_demos=2",
+]
+
+
+@pytest.fixture(scope="module")
+def sweep_demos(tmp_path_factory):
+    path = str(tmp_path_factory.mktemp("sweep_demos") / "state_2.hdf5")
+    return ensure_demos(path, "VacuumGraspState-v0", n=2, verbose=0)
+
+
+def sweep_args(out, demos, *extra):
+    grid = ["--algos", "simplified_q", "--envs", "VacuumGraspState-v0", "--cpu-scale", "--eval-episodes", "1"]
+    return [*grid, "--out", str(out), "--set", *SWEEP_SET, f"demos=\"'{demos}'\"", *extra]
+
+
+def run_sweep(*argv):
+    """Run scripts/sweep.py as a user does (its workers import its task function from the script)."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    command = [sys.executable, os.path.join(REPO, "scripts", "sweep.py"), *argv]
+    result = subprocess.run(command, cwd=REPO, capture_output=True, text=True, env=env)
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-4000:]
+    out = argv[argv.index("--out") + 1]
+    with open(os.path.join(out, "results.json")) as file:
+        return json.load(file)
+
+
+def test_sweep_local(tmp_path, sweep_demos):
+    out = tmp_path / "sweep"
+    rows = run_sweep(*sweep_args(out, sweep_demos, "--grid", "ntk_coef=0.1,0.3", "--workers", "2"))
+    assert [row["status"] for row in rows] == ["ok", "ok"]
+    assert [row["overrides"]["ntk_coef"] for row in rows] == ["0.1", "0.3"]
+    runs = read_runs([str(out)])
+    assert all(os.path.isfile(run["model"]) and os.path.isfile(run["episodes"]) for run in runs)
+    assert SimplifiedQ.load(runs[1]["model"]).ntk_coef == 0.3
+    # Started again, the sweep reuses the finished runs
+    again = run_sweep(*sweep_args(out, sweep_demos, "--grid", "ntk_coef=0.1,0.3"))
+    assert [row["wall_time_s"] for row in again] == [row["wall_time_s"] for row in rows]
+    report = load_script("evaluate").main(["--runs", str(out), "--reps", "100"])
+    assert report["success_rate"]["simplified_q"]["n_runs"] == 2
+
+
+def test_sweep_on_a_local_ray_cluster(tmp_path, sweep_demos):
+    pytest.importorskip("ray")
+    rows = run_sweep(*sweep_args(tmp_path / "sweep", sweep_demos, "--ray-address", "local", "--workers", "1"))
+    assert len(rows) == 1 and rows[0]["status"] == "ok"
+    assert os.path.isfile(tmp_path / "sweep" / "results.csv")
+
+
+def test_main_job_and_resume(tmp_path):
+    main_job = load_script("main_job")
+    out = tmp_path / "main"
+    demos = str(tmp_path / "image_2.hdf5")
+    argv = ["--out", str(out), "--demos", demos, "--n-demos", "2", "--offline-steps", "4", "--eval-episodes", "1"]
+    argv += ["--no-progress", "--checkpoint-freq", "30", "--threads", "1"]
+    summary = main_job.main([*argv, "--episodes", "1"])
+    for name in ("model.zip", "model_offline.zip", "config.json", "episodes.csv", "learning_curve.png", "feature_dots.png"):
+        assert os.path.isfile(out / name), name
+    assert json.loads((out / "summary.json").read_text()) == summary
+    assert 0.0 <= summary["success_rate"] <= 1.0 and summary["offline_gradient_steps"] == 4
+    assert summary["online_episodes"] >= 1 and summary["online_timesteps"] >= 60 and summary["wall_time_s"] > 0
+
+    resumed = main_job.main([*argv, "--episodes", "2", "--resume"])
+    assert resumed["offline_gradient_steps"] == 4  # not run again
+    assert resumed["online_timesteps"] >= 120
+    assert resumed["online_episodes"] >= 2 and resumed["gradient_steps"] > summary["gradient_steps"]
