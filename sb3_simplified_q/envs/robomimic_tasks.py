@@ -10,7 +10,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -26,8 +26,6 @@ HORIZONS: dict[str, int] = {"ph": 400, "mh": 500}
 OBS_KEYS: tuple[str, ...] = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object")
 #: robomimic's ``EnvType.ROBOSUITE_TYPE``
 ROBOSUITE_ENV_TYPE = 1
-#: robosuite's robot observables that robomimic's low-dim keys do not use (not computed, to save time)
-_UNUSED_ROBOT_OBSERVABLES = ("joint_pos_cos", "joint_pos_sin", "joint_vel", "joint_acc", "eef_quat_site", "gripper_qvel")
 
 
 class _BelowError(logging.Filter):
@@ -132,8 +130,6 @@ class RobomimicEnv(gym.Env):
 
             self.robosuite_env = robosuite.make(self.env_name, **self.robosuite_kwargs)
             self.robosuite_version = robosuite.__version__
-        for name in _UNUSED_ROBOT_OBSERVABLES:
-            self.robosuite_env.modify_observable(f"robot0_{name}", attribute="enabled", modifier=False)
 
         first = self._select(self.robosuite_env.reset())
         self._obs_shapes = {key: value.shape for key, value in first.items()}
@@ -405,20 +401,27 @@ class RobomimicDemonstrator:
 
     # --- motion primitives (generators: one yield per env step) ---
     def _move_to(
-        self, target: Any, tolerance: float = 0.01, max_steps: int = 120, stall_steps: int = 10, held: bool = False
+        self,
+        target: Any,
+        tolerance: float = 0.01,
+        max_steps: int = 120,
+        stall_steps: int | None = 10,
+        held: bool = False,
+        until: Callable[[], bool] | None = None,
     ) -> Iterator[None]:
         """
-        Go to ``target`` (a point, or a callable giving one at every step) until there or no longer closer;
-        with ``held``, stop as soon as the object is no longer in the gripper.
+        Go to ``target`` (a point, or a callable giving one at every step) until within ``tolerance``, blocked
+        (no progress over ``stall_steps``, unless ``None``), ``until()`` holds, or, with ``held``, the object is dropped.
         """
         distances: list[float] = []
         for _ in range(max_steps):
             self._target = np.asarray(target() if callable(target) else target, dtype=np.float64)
             distances.append(float(np.linalg.norm(self._target - self._eef())))
-            if distances[-1] < tolerance or (held and not self._held()):
+            if distances[-1] < tolerance or (held and not self._held()) or (until is not None and until()):
                 return
-            if len(distances) > stall_steps and min(distances[-stall_steps:]) > min(distances[:-stall_steps]) - 0.002:
-                return  # blocked (e.g. by the table): no progress over the last steps
+            if stall_steps and len(distances) > stall_steps:
+                if min(distances[-stall_steps:]) > min(distances[:-stall_steps]) - 0.002:
+                    return  # blocked (e.g. by the table)
             yield
 
     def _wait(self, steps: int) -> Iterator[None]:
@@ -486,7 +489,7 @@ class RobomimicDemonstrator:
             turn = _wrap(nut_yaw - self._object_yaw())
             self._angle = self._gripper_angle() + turn
             nut = self._object_pos()
-            aligned = np.linalg.norm(peg[:2] - nut[:2]) < 0.01 and abs(turn) < 0.1
+            aligned = np.linalg.norm(peg[:2] - nut[:2]) < 0.007 and abs(turn) < 0.08
             return self._eef() + np.array([peg[0] - nut[0], peg[1] - nut[1], (height if aligned else carry) - nut[2]])
 
         while True:
@@ -503,6 +506,13 @@ class RobomimicDemonstrator:
             nut_yaw = min(turns, key=np.cos)
             yield from self._move_to(np.array([*self._eef()[:2], carry + 0.02]), tolerance=0.02, held=True)
             yield from self._move_to(lambda: over_peg(carry), tolerance=0.004, max_steps=200, held=True)
-            yield from self._move_to(lambda: over_peg(table + 0.02), tolerance=0.01, max_steps=80, held=True)
+            yield from self._move_to(
+                lambda: over_peg(table + 0.02),
+                tolerance=0.0,
+                max_steps=100,
+                stall_steps=None,  # hovers while it aligns the nut
+                held=True,
+                until=lambda: self._object_pos()[2] < table + 0.04,
+            )
             yield from self._actuate(-1.0)
             yield from self._move_to(self._eef() + np.array([0.0, 0.0, 0.12]))
