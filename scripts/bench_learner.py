@@ -75,6 +75,32 @@ def cpu_features() -> str:
     return f"torch {th.__version__}, kernels {th.backends.cpu.get_cpu_capability()}, CPU flags {' '.join(found) or 'n/a'}"
 
 
+def matmul_gflops(dtype: th.dtype, size: tuple[int, int, int] = (1536, 2048, 2048), repeats: int = 5) -> float:
+    """Best throughput of one ``(m, k) @ (k, n)`` matrix product (bf16 goes to oneDNN's AMX kernels where the CPU has them)."""
+    m, k, n = size
+    a, b = th.randn(m, k).to(dtype), th.randn(k, n).to(dtype)
+    a @ b
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        a @ b
+        best = min(best, time.perf_counter() - start)
+    return 2 * m * k * n / best / 1e9
+
+
+def paper_block_gflop(batch: int = 512, width: int = 2048, input_dim: int = 64 + 13 + 1 + 7, n_critics: int = 2) -> float:
+    """
+    Floating-point work of one update of the paper's block (GFLOP): critic forward + backward over the 3B rows
+    [(s, a); (s, a_u); (s_n, a_n)], the NTK Gram matrix of 2B rows (forward + backward) and the actor's pass through the
+    critics (forward + backward over B rows); the actor's own 64-wide MLP is negligible.
+    """
+    row = 2 * (input_dim * width + width * width)  # forward FLOPs of one critic on one row
+    critic = n_critics * 3 * batch * row * 3
+    gram = n_critics * (2 * batch) ** 2 * width * 2 * 2
+    actor = n_critics * batch * row * 3
+    return (critic + gram + actor) / 1e9
+
+
 def random_episodes(space: spaces.Space, n_transitions: int, length: int = 60, seed: int = 0) -> DemoDataset:
     """Random episodes (channel-last images, as an env gives them) to fill the demo store in bulk."""
     rng = np.random.default_rng(seed)
@@ -156,6 +182,8 @@ def main() -> None:
     args = parser.parse_args()
     th.set_num_threads(args.threads)
     print(f"cpu: {cpu_features()}; {args.threads} threads; load average {os.getloadavg()[0]:.1f} at start")
+    fp32_rate, bf16_rate = matmul_gflops(th.float32), matmul_gflops(th.bfloat16)
+    print(f"matmul 1536x2048x2048: fp32 {fp32_rate:.0f} GFLOP/s, bf16 {bf16_rate:.0f} GFLOP/s ({bf16_rate / fp32_rate:.1f}x)")
     rep = args.repeats
     workdir = tempfile.mkdtemp()
     checkpoint = os.path.join(workdir, "encoder.pt")
@@ -200,11 +228,13 @@ def main() -> None:
         models = {
             "SAC": SAC("MultiInputPolicy", image_env, batch_size=batch, buffer_size=5000, seed=0),
             "SQ-frozen-cache-256": frozen(batch, actor_arch=(256, 256), critic_arch=(256, 256)),
+            "SQ-frozen-cache-256-bf16": frozen(batch, actor_arch=(256, 256), critic_arch=(256, 256), mixed_precision="bf16"),
             "SQ-frozen-cache-paper": frozen(batch),
             "SQ-frozen-cache-paper-bf16": frozen(batch, mixed_precision="bf16"),
         }
         models = {name: prepared(model, 2000) for name, model in models.items()}
-        n_updates = {"SAC": 10, "SQ-frozen-cache-256": 50, "SQ-frozen-cache-paper": 5, "SQ-frozen-cache-paper-bf16": 10}
+        n_updates = {"SAC": 10, "SQ-frozen-cache-256": 50, "SQ-frozen-cache-256-bf16": 50}
+        n_updates.update({"SQ-frozen-cache-paper": 5, "SQ-frozen-cache-paper-bf16": 10})
         times = seconds_per_update(models, n_updates, rep)
         rates = " | ".join(f"{name} {1 / t:.1f}" for name, t in times.items())
         ratios = ", ".join(f"{name}/SAC {times['SAC'] / t:.1f}x" for name, t in times.items() if name != "SAC")
@@ -228,7 +258,13 @@ def main() -> None:
         print(
             f"[c] paper block, 60 updates at batch {batch}, actor 64x64 tanh, twin critics 2048x2048 ReLU: "
             f"frozen + cache {block['frozen-cache']:.1f} s fp32, {block['frozen-cache-bf16']:.1f} s bf16 (target < 5 s); "
-            f"E2E {block['e2e']:.0f} s fp32, {block['e2e-bf16']:.0f} s bf16 (from {args.e2e_updates} updates x 20)"
+            f"E2E {block['e2e']:.0f} s fp32, {block['e2e-bf16']:.0f} s bf16 (scaled from {args.e2e_updates} updates)"
+        )
+        work = 60 * paper_block_gflop()
+        print(
+            f"[c] the frozen block is {work / 1e3:.1f} TFLOP: at the matmul rates above its floor on this machine is "
+            f"{work / fp32_rate:.0f} s fp32, {work / bf16_rate:.0f} s bf16; "
+            f"achieved {work / block['frozen-cache']:.0f} / {work / block['frozen-cache-bf16']:.0f} GFLOP/s"
         )
         print(
             f"[d] bf16 vs fp32 on the paper block: frozen + cache {block['frozen-cache'] / block['frozen-cache-bf16']:.2f}x "
