@@ -84,6 +84,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict]:
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--quality", default="ph", choices=["ph", "mh"])
+    parser.add_argument("--no-augment", action="store_true", help="BC without DrQ random shifts of the demo images")
     args = parser.parse_args(argv)
     th.set_num_threads(1)
     env_kwargs = {"obs_mode": args.obs_mode}
@@ -111,11 +112,15 @@ def main(argv: list[str] | None = None) -> dict[str, dict]:
         f"P-stop {stats['p_stop_rate']:.1%}), {len(dataset)} transitions, {time.perf_counter() - start:.0f} s"
     )
     start = time.perf_counter()
-    model = BC("MultiInputPolicy", env, demos=dataset, batch_size=args.batch_size, seed=args.seed)
+    buffer_kwargs = {"augment_offline": not args.no_augment}
+    model = BC(
+        "MultiInputPolicy", env, demos=dataset, batch_size=args.batch_size, replay_buffer_kwargs=buffer_kwargs, seed=args.seed
+    )
     model.learn(args.gradient_steps)
     print(f"BC: {args.gradient_steps} gradient steps in {time.perf_counter() - start:.0f} s")
     results["bc"] = evaluate(env, lambda obs: model.predict(obs, deterministic=True)[0], args.n_attempts)
-    report(f"BC, {args.n_demos} demos, {args.obs_mode} obs", results["bc"])
+    augment = "" if args.no_augment or args.obs_mode == "state" else ", DrQ shifts"
+    report(f"BC, {args.n_demos} demos, {args.obs_mode} obs{augment}", results["bc"])
     env.close()
     return results
 

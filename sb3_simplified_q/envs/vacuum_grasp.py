@@ -150,9 +150,14 @@ class VacuumGraspEnv(gym.Env):
     at the last step); ``info["p_stop"]`` and ``info["p_stop_reason"]`` (``""``, ``"contact_force"``,
     ``"joint_limit"``, ``"workspace"`` or ``"singularity"``) report a protective stop, which terminates.
 
-    A reset puts the arm at its home pose above the bin (with small joint noise). The items are dropped at
-    random places after a successful attempt, after a seeded reset, and with ``reset_item="random"``; with
-    ``reset_item="stay"`` they otherwise stay where the previous attempt left them (unless outside the bin).
+    A reset puts the arm at its home pose above the bin (with small joint noise). The items and a loose foam pad
+    are dropped at random places (an item lands tilted on the pad's edge half of the time) after a successful
+    attempt, after a seeded reset, and with ``reset_item="random"``; with ``reset_item="stay"`` they otherwise
+    stay where the previous attempt left them (unless outside the bin).
+
+    Suction: an ``adhesion`` actuator on the cup (200 N) whose control is ``seal ** 2``, the seal quality in
+    [0, 1] being the product of the cup's overlap with the flat middle of the item's face, its alignment with
+    the face and its closeness to it (see ``seal``).
 
     :param obs_mode: ``"image"`` (wrist camera) or ``"state"`` (privileged low-dim item state instead)
     :param render_mode: ``None`` or ``"rgb_array"`` (third-person camera, 320x240)
@@ -576,7 +581,7 @@ class OperatorSkill:
 
 OPERATOR_SKILLS: dict[str, OperatorSkill] = {
     "ph": OperatorSkill((0, 2), 0.1, 0.15, 0.05, (2.0, 3.5), (0.04, 0.16), 0.08),
-    "mh": OperatorSkill((1, 3), 0.18, 0.35, 0.1, (1.5, 4.5), (0.03, 0.2), 0.1),
+    "mh": OperatorSkill((0, 3), 0.15, 0.3, 0.08, (1.5, 4.5), (0.04, 0.2), 0.1),
 }
 DESCENT_SPEED = 0.1  # m/s along the face normal, slowing down near the face
 PRESS_DEPTH = 0.005  # m: the operator aims this far into the face
