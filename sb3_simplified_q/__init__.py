@@ -11,6 +11,7 @@ from sb3_simplified_q.common.datasets import (
     record_episodes,
     write_robomimic_hdf5,
 )
+from sb3_simplified_q.common.evaluation import evaluate_policy_success
 from sb3_simplified_q.simplified_q import CQL, DR3, SACLN, CrossQCQL, SimplifiedQ
 
 __version__ = "0.1.0"
@@ -40,6 +41,7 @@ __all__ = [
     "RecordEpisodes",
     "SimplifiedQ",
     "__version__",
+    "evaluate_policy_success",
     "load_robomimic_hdf5",
     "record_episodes",
     "write_robomimic_hdf5",

@@ -173,10 +173,6 @@ def test_recorded_hdf5_has_robomimic_layout_and_reloads(lift_demos):
     env.close()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="record_episodes does not yet take robomimic's env_args and model_file from the env (env_args, get_model_xml)",
-)
 def test_recorded_hdf5_has_robosuite_env_meta(lift_demos):
     path, _, _ = lift_demos
     with h5py.File(path, "r") as f:

@@ -93,6 +93,8 @@ class DemoDataset:
 
 
 def _env_args(env: gym.Env, env_kwargs: dict[str, Any] | None) -> dict[str, Any]:
+    if hasattr(env.unwrapped, "env_args"):  # an env that knows its robomimic env metadata (the robosuite tasks)
+        return dict(env.unwrapped.env_args)
     spec = env.unwrapped.spec if env.unwrapped.spec is not None else env.spec
     env_name = spec.id if spec is not None else type(env.unwrapped).__name__
     return {"env_name": env_name, "type": GYM_ENV_TYPE, "env_kwargs": dict(env_kwargs or {})}
@@ -215,7 +217,9 @@ def record_episodes(
         "mean_length": float(np.mean([len(episode) for episode in kept])) if kept else 0.0,
         "p_stop_rate": p_stops / max(attempts, 1),
     }
-    return DemoDataset(episodes=kept, env_args=recorder.dataset.env_args), stats
+    get_model_xml = getattr(env.unwrapped, "get_model_xml", None)
+    model_files = [get_model_xml()] * len(kept) if get_model_xml is not None and kept else None
+    return DemoDataset(episodes=kept, env_args=recorder.dataset.env_args, model_files=model_files), stats
 
 
 def write_robomimic_hdf5(
