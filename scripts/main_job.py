@@ -56,7 +56,7 @@ CPU_HYPERPARAMS: dict[str, Any] = {
     "learning_rate": 3e-4,
     "online_learning_rate": 3e-4,  # the paper's online rate for an encoder trained end to end
     "batch_size": 128,  # 64 demo + 64 online transitions online
-    "buffer_size": 10_000,  # more than the online attempts need (checkpoints pickle the whole store)
+    "buffer_size": 100_000,
     "train_freq": (1, "episode"),
     "gradient_steps": 20,
     "n_steps": 3,
@@ -84,7 +84,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=0, help="Seed of the run")
     parser.add_argument("--checkpoint-freq", type=int, default=600, help="Training steps between two checkpoints")
     parser.add_argument("--resume", action="store_true", help="Continue from the newest checkpoint in --out")
-    parser.add_argument("--threads", type=int, default=0, help="PyTorch threads (0: PyTorch's default)")
+    parser.add_argument("--threads", type=int, default=1, help="PyTorch threads (1 is fastest on a shared machine)")
     parser.add_argument("--no-progress", action="store_true", help="Hide the progress bar")
     return parser.parse_args(argv)
 

@@ -126,7 +126,7 @@ SWEEP_SET = [
     "offline_gradient_steps=5",
     "batch_size=16",
     "gradient_steps=2",
-    "policy_kwargs=\"'dict(net_arch=[16])'\"",
+    "policy_kwargs='dict(net_arch=[16])'",  # no shell here: the zoo gets the Python literal as it is
     "n_demos=2",
 ]
 
@@ -139,7 +139,7 @@ def sweep_demos(tmp_path_factory):
 
 def sweep_args(out, demos, *extra):
     grid = ["--algos", "simplified_q", "--envs", "VacuumGraspState-v0", "--cpu-scale", "--eval-episodes", "1"]
-    return [*grid, "--out", str(out), "--set", *SWEEP_SET, f"demos=\"'{demos}'\"", *extra]
+    return [*grid, "--out", str(out), "--set", *SWEEP_SET, f"demos='{demos}'", *extra]
 
 
 def run_sweep(*argv):

@@ -58,11 +58,12 @@ RobomimicSquare-v0:
 cpu_scale:
   # VacuumGrasp-v0 at CPU scale: the main job's defaults (scripts/main_job.py)
   VacuumGrasp-v0: &vacuum_cpu
-    n_timesteps: 3000             # 50 attempts
-    offline_gradient_steps: 1500
+    n_timesteps: 2400             # 40 attempts
+    offline_gradient_steps: 1200
     online_learning_rate: !!float 3e-4   # the encoder is trained end to end here
     batch_size: 128
     gradient_steps: 20
+    ent_coef: auto_0.01           # SAC's initial 1.0 decays too slowly in a short run (exploration P-stops the arm)
     policy_kwargs: "dict(net_arch=dict(pi=[64, 64], qf=[256, 256]), activation_fn=nn.Tanh, critic_activation_fn=nn.ReLU)"
   VacuumGraspState-v0:
     <<: *vacuum_cpu

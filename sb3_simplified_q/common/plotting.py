@@ -138,7 +138,8 @@ def learning_curves_from_logs(
             if min(len(r) for r in rates) == 0:
                 raise ValueError(f"{label}: a run has fewer than {block} online episodes, too few for a learning curve")
             mid, low, high = learning_curve(rates, reps=reps, seed=seed)
-            curves[key][f"{label} ({len(logs)} runs)"] = (block * np.arange(1, len(mid) + 1), mid, low, high)
+            runs = f"{len(logs)} run" + ("s" if len(logs) > 1 else "")
+            curves[key][f"{label} ({runs})"] = (block * np.arange(1, len(mid) + 1), mid, low, high)
     return plot_learning_curves(curves["success"], curves["p_stop"], path, block)
 
 
