@@ -36,12 +36,14 @@ def test_ntk_cross_by_hand():
     assert ntk_penalty(PHI_A, PHI_B, mode="cross").item() == pytest.approx(0.5)
 
 
-def test_ntk_brute_force_random():
+@pytest.mark.parametrize("batch, dim", [(5, 3), (3, 8), (4, 4)])  # narrow features, wide features, square
+def test_ntk_brute_force_random(batch, dim):
     gen = th.Generator().manual_seed(0)
-    phi_a, phi_b = th.randn(5, 3, generator=gen), th.randn(5, 3, generator=gen)
+    phi_a, phi_b = th.randn(batch, dim, generator=gen), th.randn(batch, dim, generator=gen)
     z = th.cat([phi_a, phi_b])
-    gram = sum(float(z[i] @ z[j]) ** 2 for i in range(10) for j in range(10) if i != j) / 100
-    cross = sum(float(phi_a[i] @ phi_b[j]) ** 2 for i in range(5) for j in range(5) if i != j) / 20
+    n = 2 * batch
+    gram = sum(float(z[i] @ z[j]) ** 2 for i in range(n) for j in range(n) if i != j) / n**2
+    cross = sum(float(phi_a[i] @ phi_b[j]) ** 2 for i in range(batch) for j in range(batch) if i != j) / (batch * (batch - 1))
     assert ntk_penalty(phi_a, phi_b, "gram").item() == pytest.approx(gram, rel=1e-5)
     assert ntk_penalty(phi_a, phi_b, "cross").item() == pytest.approx(cross, rel=1e-5)
 

@@ -39,15 +39,30 @@ def ntk_penalty(phi_a: th.Tensor, phi_b: th.Tensor, mode: str = "gram") -> th.Te
         raise ValueError(f"phi_a and phi_b must have the same shape, got {tuple(phi_a.shape)} and {tuple(phi_b.shape)}")
     if mode == "gram":
         z = th.cat([phi_a, phi_b], dim=-2)
-        gram = (z @ z.transpose(-1, -2)) ** 2
-        gram = gram * (1.0 - th.eye(gram.shape[-1], dtype=gram.dtype, device=gram.device))
-        return (gram.mean(dim=(-1, -2))).sum()
+        n_rows = z.shape[-2]
+        return (_off_diagonal_squared_sum(z, z) / n_rows**2).sum()
     batch = phi_a.shape[-2]
     if batch < 2:
         raise ValueError("ntk_penalty(mode='cross') needs a batch of at least 2 transitions")
-    cross = (phi_a @ phi_b.transpose(-1, -2)) ** 2
-    off_diagonal = 1.0 - th.eye(batch, dtype=cross.dtype, device=cross.device)
-    return ((cross * off_diagonal).sum(dim=(-1, -2)) / (batch * (batch - 1))).sum()
+    return (_off_diagonal_squared_sum(phi_a, phi_b) / (batch * (batch - 1))).sum()
+
+
+def _off_diagonal_squared_sum(x: th.Tensor, y: th.Tensor) -> th.Tensor:
+    """
+    ``sum_{i != j} (x_i^T y_j)**2`` over rows of ``x`` and ``y`` (shape ``(..., n, d)``), per leading index.
+
+    Computed in whichever space is smaller: ``||x y^T||_F^2 = <x^T x, y^T y>_F`` costs ``n d^2`` instead of
+    ``n^2 d``, so wide batches of narrow features never build the ``n x n`` matrix.
+    """
+    n_rows, dim = x.shape[-2], x.shape[-1]
+    diagonal = ((x * y).sum(dim=-1) ** 2).sum(dim=-1)
+    if dim < n_rows:
+        gram_x = x.transpose(-1, -2) @ x
+        gram_y = gram_x if y is x else y.transpose(-1, -2) @ y
+        full = (gram_x * gram_y).sum(dim=(-1, -2))
+    else:
+        full = ((x @ y.transpose(-1, -2)) ** 2).sum(dim=(-1, -2))
+    return full - diagonal
 
 
 def dr3_penalty(phi: th.Tensor, phi_next: th.Tensor) -> th.Tensor:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -283,6 +285,9 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
         self.actor = self.policy.actor
         self.critic = self.policy.critic
         self.critic_target = self.policy.critic_target
+        self._critic_head_parameters = [
+            param for name, param in self.critic.named_parameters() if not name.startswith("features_extractor")
+        ]
 
     def _entropy_coefficient(self, log_prob: th.Tensor) -> tuple[th.Tensor, th.Tensor | None]:
         """Current entropy coefficient and, when it is learned, its loss (SAC's automatic tuning)."""
@@ -387,13 +392,15 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
             critic_loss.backward()
             self.critic.optimizer.step()
 
-            # Actor: batch-normalised critics are evaluated with their running statistics, as in CrossQ
+            # Actor: batch-normalised critics are evaluated with their running statistics, as in CrossQ;
+            # the critic's weights are frozen so that the backward pass computes no gradient it would throw away
             self.critic.set_training_mode(False)
-            q_pi = self.critic.q_and_features(embedding.detach(), actions_pi)[0]
+            with _requires_grad(self._critic_head_parameters, False):
+                q_pi = self.critic.q_and_features(embedding.detach(), actions_pi)[0]
+                actor_loss = (ent_coef * log_prob - q_pi.min(dim=0).values.unsqueeze(-1)).mean()
+                self.actor.optimizer.zero_grad()
+                actor_loss.backward()
             self.critic.set_training_mode(True)
-            actor_loss = (ent_coef * log_prob - q_pi.min(dim=0).values.unsqueeze(-1)).mean()
-            self.actor.optimizer.zero_grad()
-            actor_loss.backward()
             self.actor.optimizer.step()
 
             if self.critic_target is not None and self._n_updates % self.target_update_interval == 0:
@@ -401,27 +408,28 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
                 polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
             self._n_updates += 1
 
-            with th.no_grad():
-                step_stats = {
-                    "critic_loss": critic_loss.detach(),
-                    "td_loss": td_loss.detach(),
-                    "cql_loss": cql_loss.detach(),
-                    "ntk_loss": ntk_loss.detach(),
-                    "dr3_loss": dr3_loss.detach(),
-                    "actor_loss": actor_loss.detach(),
-                    "ent_coef": ent_coef,
-                    "q_mean": q_data.mean(),
-                    "q_max": q_data.max(),
-                    "feature_dot_abs_mean": feature_dot_abs_mean(phi_data, phi_data),
-                }
-                if ent_coef_loss is not None:
-                    step_stats["ent_coef_loss"] = ent_coef_loss.detach()
+            step_stats = {
+                "critic_loss": critic_loss,
+                "td_loss": td_loss,
+                "cql_loss": cql_loss,
+                "ntk_loss": ntk_loss,
+                "dr3_loss": dr3_loss,
+                "actor_loss": actor_loss,
+                "ent_coef": ent_coef,
+                "q_mean": q_data.mean(),
+            }
+            if ent_coef_loss is not None:
+                step_stats["ent_coef_loss"] = ent_coef_loss
             for key, value in step_stats.items():
-                stats.setdefault(key, []).append(value.item())
+                stats.setdefault(key, []).append(value.detach().reshape(()))
 
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        for key, values in stats.items():
-            self.logger.record(f"train/{key}", float(np.mean(values)))
+        for key, values in stats.items():  # one device sync per statistic
+            self.logger.record(f"train/{key}", th.stack(values).mean().item())
+        if gradient_steps > 0:  # diagnostics of the last batch
+            with th.no_grad():
+                self.logger.record("train/q_max", q_data.max().item())
+                self.logger.record("train/feature_dot_abs_mean", feature_dot_abs_mean(phi_data, phi_data).item())
 
     def learn(
         self: SelfSimplifiedQ,
@@ -455,7 +463,14 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
             self._custom_logger = custom_logger
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "actor", "critic", "critic_target", "_demo_dataset"]
+        return [
+            *super()._excluded_save_params(),
+            "actor",
+            "critic",
+            "critic_target",
+            "_demo_dataset",
+            "_critic_head_parameters",
+        ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts = ["policy", "actor.optimizer", "critic.optimizer"]
@@ -465,6 +480,19 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
         else:
             saved_pytorch_variables = ["ent_coef_tensor"]
         return state_dicts, saved_pytorch_variables
+
+
+@contextmanager
+def _requires_grad(parameters: list[th.nn.Parameter], flag: bool) -> Iterator[None]:
+    """Temporarily set ``requires_grad`` of parameters that currently require gradients."""
+    changed = [param for param in parameters if param.requires_grad != flag]
+    for param in changed:
+        param.requires_grad_(flag)
+    try:
+        yield
+    finally:
+        for param in changed:
+            param.requires_grad_(not flag)
 
 
 def _check_coefficients(**coefficients: float) -> None:
