@@ -10,7 +10,7 @@ not import MuJoCo models or robosuite.
 from gymnasium.envs.registration import register, registry
 
 from sb3_simplified_q.envs.demo_cache import ensure_demos
-from sb3_simplified_q.envs.demonstrators import DEMONSTRATORS, collect_demos, make_demonstrator
+from sb3_simplified_q.envs.demonstrators import collect_demos, make_demonstrator
 
 if "VacuumGrasp-v0" not in registry:
     register(
@@ -27,7 +27,6 @@ if "VacuumGraspState-v0" not in registry:
         max_episode_steps=60,
         kwargs={"obs_mode": "state"},
     )
-DEMONSTRATORS.setdefault("VacuumGraspState-v0", DEMONSTRATORS["VacuumGrasp-v0"])
 
 for _task in ("Lift", "Can", "Square"):
     if f"Robomimic{_task}-v0" not in registry:

@@ -15,6 +15,7 @@ import gymnasium as gym
 #: env id -> "module:Class" of its scripted demonstrator
 DEMONSTRATORS: dict[str, str] = {
     "VacuumGrasp-v0": "sb3_simplified_q.envs.vacuum_grasp:VacuumGraspDemonstrator",
+    "VacuumGraspState-v0": "sb3_simplified_q.envs.vacuum_grasp:VacuumGraspDemonstrator",
     "RobomimicLift-v0": "sb3_simplified_q.envs.robomimic_tasks:RobomimicDemonstrator",
     "RobomimicCan-v0": "sb3_simplified_q.envs.robomimic_tasks:RobomimicDemonstrator",
     "RobomimicSquare-v0": "sb3_simplified_q.envs.robomimic_tasks:RobomimicDemonstrator",
