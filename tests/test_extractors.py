@@ -175,7 +175,7 @@ def test_hilp_value_loss_by_hand():
     # a negative advantage gets the weight 1 - expectile; the ensemble losses add up
     far_next = th.tensor([[[30.0, 40.0], [2.0, 0.0]]])
     low = hilp_value_loss(phi_s, phi_g, target_s, far_next, target_g, successes, gamma, expectile)
-    q = -1 + 0.5 * hilbert_value(far_next[0, 0], target_g[0, 0])
+    q = -1 + 0.5 * hilbert_value(far_next[0, 0], target_g[0, 0]).item()
     assert low.item() == pytest.approx((0.1 * (q + 5.0) ** 2 + 0.9 * 1e-6) / 2, rel=1e-5)
     twice = hilp_value_loss(
         *(t.expand(2, -1, -1) for t in (phi_s, phi_g, target_s, target_next, target_g)), successes, gamma, expectile
