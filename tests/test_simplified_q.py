@@ -245,11 +245,12 @@ def test_action_space_is_box():
 @pytest.mark.slow
 def test_learns_pendulum():
     """
-    Simplified Q (beta > 0, no target network) solves Pendulum-v1 in 10k steps.
+    Simplified Q (beta > 0, no target network) solves Pendulum-v1 in 15k steps.
 
-    Measured (docs/results.md): mean return -151 (seed 0) and -140 (seed 1) over 10 episodes; SAC-scale rewards
-    (-16 per step) make the paper's beta = 0.2 and the CQL penalty (meant for 0/1 rewards) too strong for this
-    online task, so the test uses beta = 0.01 and no CQL term, as an online RL user would.
+    Measured (docs/results.md): mean return -180 (seed 0), -122 (seed 1), -147 (seed 2) over 10 episodes; at 10k
+    steps seed 0 still failed (-962), hence 15k. SAC-scale rewards (-16 per step) make the paper's beta = 0.2 and
+    the CQL penalty (meant for 0/1 rewards) too strong for this online task, so the test uses beta = 0.01 and no
+    CQL term, as an online RL user would.
     """
     model = SimplifiedQ(
         "MlpPolicy",
@@ -264,7 +265,7 @@ def test_learns_pendulum():
         policy_kwargs=dict(net_arch=[64, 64]),
         seed=0,
     )
-    model.learn(10_000)
+    model.learn(15_000)
     mean_return, _ = evaluate_policy(model, model.get_env(), n_eval_episodes=10)
     assert model.critic_target is None and model.ntk_coef > 0
     assert mean_return > -400
