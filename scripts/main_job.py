@@ -9,7 +9,8 @@ The main job (``make run``): Simplified Q, offline then online, on ``VacuumGrasp
    ``progress.csv``, ``learning_curve.png``, the diagnostic figures and ``summary.json`` (success and P-stop
    rates, wall times).
 
-The defaults below finish in about 20 minutes on 2 CPU cores; every one can be changed on the command line.
+The defaults below finish in about 7 minutes on 2 CPU cores (the budget is 20); every one can be changed on the
+command line.
 """
 
 from __future__ import annotations
