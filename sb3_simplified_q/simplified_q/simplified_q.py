@@ -315,7 +315,7 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
         needs_next_features = joint_forward or self.ntk_coef > 0 or self.dr3_coef > 0
         needs_uniform = self.cql_alpha > 0 or self.ntk_coef > 0
         action_dim = self.action_space.shape[0]  # type: ignore[index]
-        stats: dict[str, list[float]] = {}
+        stats: dict[str, list[th.Tensor]] = {}
 
         for _ in range(gradient_steps):
             data = self._sample(batch_size, offline)
