@@ -202,6 +202,11 @@ class EpisodeStore:
         np.take(flat, slots * self.n_lanes + lanes, axis=0, out=out, mode="clip")
 
 
+def image_keys(obs_spaces: dict[str, spaces.Space]) -> dict[str, bool]:
+    """Image key -> whether the image is channel-first (SB3's ``is_image_space`` conventions)."""
+    return {key: is_image_space_channels_first(space) for key, space in obs_spaces.items() if is_image_space(space)}
+
+
 class _DemoBufferMixin:
     """The shared mechanism of ``DemoReplayBuffer`` and ``DictDemoReplayBuffer`` (observations as a dict inside)."""
 
@@ -244,10 +249,7 @@ class _DemoBufferMixin:
         self.demo_buffer_size = demo_buffer_size if demo_buffer_size is not None else buffer_size
         self.buffer_size = max(buffer_size // self.n_envs, 2)
         self._obs_spaces = obs_spaces
-        #: image key -> whether it is channel-first
-        self._image_keys = {
-            key: is_image_space_channels_first(space) for key, space in obs_spaces.items() if is_image_space(space)
-        }
+        self._image_keys = image_keys(obs_spaces)
         self.n_self_imitated = 0
         self.reset()
 

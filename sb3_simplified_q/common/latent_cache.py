@@ -20,11 +20,11 @@ from typing import Any
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.preprocessing import get_obs_shape, is_image_space, is_image_space_channels_first
+from stable_baselines3.common.preprocessing import get_obs_shape
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_simplified_q.common.augment import random_shift
-from sb3_simplified_q.common.buffers import DictDemoReplayBuffer
+from sb3_simplified_q.common.buffers import DictDemoReplayBuffer, image_keys
 from sb3_simplified_q.common.datasets import DemoDataset, validate_dataset
 from sb3_simplified_q.common.extractors import ImageDictExtractor
 
@@ -67,11 +67,7 @@ class LatentCacheReplayBuffer(DictDemoReplayBuffer):
         if not isinstance(observation_space, spaces.Dict):
             raise ValueError(f"LatentCacheReplayBuffer needs a Dict observation space, got {observation_space}")
         self.image_observation_space = observation_space
-        self.image_keys = {
-            key: is_image_space_channels_first(space)
-            for key, space in observation_space.spaces.items()
-            if is_image_space(space)
-        }
+        self.image_keys = image_keys(observation_space.spaces)
         if not self.image_keys:
             raise ValueError(f"LatentCacheReplayBuffer needs an image key in the observation space, got {observation_space}")
         self.n_copies = 1
