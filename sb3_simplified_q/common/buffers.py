@@ -243,6 +243,7 @@ class _DemoBufferMixin:
         self.n_steps = n_steps
         self.gamma = gamma
         self.demo_ratio = demo_ratio
+        self.last_demo_count = 0
         self.self_imitation = self_imitation
         self.augment_offline = augment_offline
         self.augment_online = augment_online
@@ -380,6 +381,7 @@ class _DemoBufferMixin:
         self, batch_size: int, env: VecNormalize | None, offline: bool
     ) -> tuple[dict[str, np.ndarray], np.ndarray, dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
         n_demo = self._demo_count(batch_size, offline)
+        self.last_demo_count = n_demo  # the first n_demo rows of the batch come from the demo store
         obs = {key: np.empty((batch_size, *space.shape), dtype=space.dtype) for key, space in self._obs_spaces.items()}
         next_obs = {key: np.empty_like(value) for key, value in obs.items()}
         actions = np.empty((batch_size, self.online.actions.shape[-1]), dtype=np.float32)

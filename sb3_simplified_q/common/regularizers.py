@@ -14,7 +14,7 @@ import math
 import torch as th
 
 NTK_MODES = ("gram", "cross")
-CQL_MODES = ("weighted", "logsumexp")
+CQL_MODES = ("weighted", "logsumexp", "robomimic")
 
 
 def ntk_penalty(phi_a: th.Tensor, phi_b: th.Tensor, mode: str = "gram") -> th.Tensor:
@@ -101,14 +101,17 @@ def cql_penalty(
       not push in-distribution Q-values up.
     - ``"logsumexp"`` (CQL(H)): ``mean[log (1/K) sum_k exp(Q(s, a'_k) - log mu(a'_k)) - Q(s, a)]``, the
       importance-sampled estimate of ``log integral exp Q(s, a) da`` minus the data Q-value.
+    - ``"robomimic"`` (the authors' released code): ``mean[log sum_k exp(Q(s, a'_k) - log mu_k(a'_k)) - Q(s, a)]``,
+      without the ``-log K``; its ``K`` samples mix proposals (uniform, ``pi(s)``, ``pi(s')``), each with its own
+      ``log mu_k`` (pass a tensor of shape ``(K, B)``, detached).
 
     :param q_sampled: Q-values of the sampled actions, shape ``(..., K, B)``
     :param sampled_actions: The sampled actions, shape ``(K, B, action_dim)``
     :param q_data: Q-values of the data actions, shape ``(..., B)``
     :param data_actions: The data actions, shape ``(B, action_dim)``
-    :param mode: ``"weighted"`` or ``"logsumexp"``
+    :param mode: ``"weighted"``, ``"logsumexp"`` or ``"robomimic"``
     :param log_density: ``log mu(a')`` of the sampled actions (a scalar for the uniform proposal, or
-        a tensor broadcastable to ``(K, B)``); only used by ``"logsumexp"``
+        a tensor broadcastable to ``(K, B)``); not used by ``"weighted"``
     :return: Scalar penalty (summed over leading ensemble dimensions)
     """
     if mode not in CQL_MODES:
@@ -116,8 +119,9 @@ def cql_penalty(
     if mode == "weighted":
         weights = 1.0 - th.exp(-((data_actions.unsqueeze(0) - sampled_actions) ** 2).sum(dim=-1))
         return ((weights * q_sampled).mean(dim=(-1, -2))).sum()
-    n_samples = q_sampled.shape[-2]
-    log_integral = th.logsumexp(q_sampled - log_density, dim=-2) - math.log(n_samples)
+    # "logsumexp" averages the importance weights (-log K); the released robomimic code sums them
+    log_n = math.log(q_sampled.shape[-2]) if mode == "logsumexp" else 0.0
+    log_integral = th.logsumexp(q_sampled - log_density, dim=-2) - log_n
     return ((log_integral - q_data).mean(dim=-1)).sum()
 
 

@@ -76,8 +76,13 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
     :param ent_coef: Entropy regularization coefficient, ``"auto"`` (or ``"auto_0.1"``) to learn it as in SAC
     :param target_entropy: target entropy when learning ``ent_coef``
     :param cql_alpha: Coefficient of the CQL penalty (0 disables it)
-    :param cql_mode: ``"weighted"`` (the paper's distance-weighted penalty) or ``"logsumexp"`` (CQL(H))
-    :param cql_n_actions: Number of uniform actions per state for the CQL penalty
+    :param cql_mode: ``"weighted"`` (the paper's distance-weighted penalty), ``"logsumexp"`` (CQL(H) on uniform
+        actions) or ``"robomimic"`` (the released code's CQL(H): ``cql_n_actions`` uniform, ``pi(s)`` and ``pi(s')``
+        actions, all evaluated at ``s`` with their importance weights, no ``-log K``)
+    :param cql_n_actions: Number of actions per state and per proposal for the CQL penalty (10 in the released code)
+    :param cql_target_gap: Learn a Lagrange multiplier on the CQL term that holds the penalty of each critic, times
+        ``cql_alpha``, at this gap (5 in the released code); ``None``: the coefficient is ``cql_alpha`` alone
+    :param cql_weight_lr: Learning rate of the CQL Lagrange multiplier (with ``cql_target_gap``)
     :param ntk_coef: Coefficient beta of the NTK regulariser (0 disables it)
     :param ntk_mode: ``"gram"`` (the released code: squared Gram matrix of ``[Phi(s_n, a_n); Phi(s, a_u)]``
         without its diagonal; the default, as it is what the paper's results were obtained with) or
@@ -86,6 +91,10 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
     :param use_target_network: Bootstrap from a polyak-averaged target critic (the baselines) instead of the online one
     :param target_update_interval: update the target network every ``target_update_interval`` gradient steps
     :param deterministic_backup: Leave the entropy term out of the target (as the released code)
+    :param actor_bc_coef: Weight of a behaviour-cloning term in the actor loss (not in the paper; 0 disables it):
+        ``actor_bc_coef * mean|Q(s, a~)| * mean ||pi(s) - a||**2`` over the demo-store part of each batch, with
+        ``pi(s)`` the deterministic action. The ``mean|Q|`` factor (no gradient) makes it independent of the reward
+        scale, as TD3+BC's normalisation: ``actor_bc_coef = 1 / alpha`` of TD3+BC (0.4 for its 2.5)
     :param demos: Demonstrations: a robomimic-format HDF5 path, a list of paths or an in-memory ``DemoDataset``
     :param demo_filter_key: Filter key of the HDF5 ``mask`` group to load (e.g. ``"train"``)
     :param demo_key_map: Renames dataset observation keys to the env's keys (``{"dataset_key": "env_key"}``)
@@ -137,12 +146,15 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
         cql_alpha: float = 1.0,
         cql_mode: str = "weighted",
         cql_n_actions: int = 1,
+        cql_target_gap: float | None = None,
+        cql_weight_lr: float = 1e-3,
         ntk_coef: float = 0.2,
         ntk_mode: str = "gram",
         dr3_coef: float = 0.0,
         use_target_network: bool = False,
         target_update_interval: int = 1,
         deterministic_backup: bool = True,
+        actor_bc_coef: float = 0.0,
         demos: DemoSource = None,
         demo_filter_key: str | None = None,
         demo_key_map: dict[str, str] | None = None,
@@ -168,6 +180,11 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
             raise ValueError(f"Unknown ntk_mode {ntk_mode!r}, expected one of {NTK_MODES}")
         if cql_n_actions < 1:
             raise ValueError(f"cql_n_actions must be at least 1, got {cql_n_actions}")
+        if cql_target_gap is not None and cql_alpha <= 0:
+            raise ValueError("cql_target_gap needs cql_alpha > 0 (the Lagrange multiplier scales the CQL penalty)")
+        if cql_mode == "robomimic" and use_sde:
+            raise ValueError("cql_mode='robomimic' samples the squashed Gaussian policy: it does not support use_sde")
+        _check_coefficients(actor_bc_coef=actor_bc_coef, cql_weight_lr=cql_weight_lr)
         if offline_gradient_steps < 0:
             raise ValueError(f"offline_gradient_steps must be non-negative, got {offline_gradient_steps}")
         super().__init__(
@@ -205,6 +222,11 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
         self.cql_alpha = cql_alpha
         self.cql_mode = cql_mode
         self.cql_n_actions = cql_n_actions
+        self.cql_target_gap = cql_target_gap
+        self.cql_weight_lr = cql_weight_lr
+        self.log_cql_weight: th.Tensor | None = None
+        self.cql_weight_optimizer: th.optim.Adam | None = None
+        self.actor_bc_coef = actor_bc_coef
         self.ntk_coef = ntk_coef
         self.ntk_mode = ntk_mode
         self.dr3_coef = dr3_coef
@@ -271,6 +293,11 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
             self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.lr_schedule(1))
         else:
             self.ent_coef_tensor = th.tensor(float(self.ent_coef), device=self.device)
+        if self.cql_target_gap is not None:
+            self.log_cql_weight = th.zeros(1, device=self.device, requires_grad=True)
+            self.cql_weight_optimizer = th.optim.Adam([self.log_cql_weight], lr=self.cql_weight_lr)
+        if self.actor_bc_coef > 0 and not hasattr(self.replay_buffer, "add_demos"):
+            raise ValueError("actor_bc_coef > 0 needs a replay buffer with a demo store (a DemoReplayBuffer)")
         if hasattr(self.replay_buffer, "attach_encoder"):  # LatentCacheReplayBuffer: latents of the frozen encoder
             self.replay_buffer.attach_encoder(self.policy.latent_encoder())
         self._add_demos()
@@ -314,6 +341,8 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
         joint_forward = not self.use_target_network  # bootstrap from the online critic's own forward pass
         needs_next_features = joint_forward or self.ntk_coef > 0 or self.dr3_coef > 0
         needs_uniform = self.cql_alpha > 0 or self.ntk_coef > 0
+        policy_proposals = self.cql_alpha > 0 and self.cql_mode == "robomimic"
+        n_proposed = self.cql_n_actions * (3 if policy_proposals else 1)
         action_dim = self.action_space.shape[0]  # type: ignore[index]
         stats: dict[str, list[th.Tensor]] = {}
 
@@ -337,18 +366,25 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
                 next_actions, next_log_prob = self.actor.action_log_prob(data.next_observations)
                 next_log_prob = next_log_prob.reshape(-1, 1)
 
-            # One critic forward over [(s, a); (s, a_u) x K; (s_n, a_n)], observation features computed once
-            uniform_actions = th.rand(self.cql_n_actions, n_batch, action_dim, device=self.device) * 2 - 1
+            # One critic forward over [(s, a); (s, a') x K'; (s_n, a_n)], observation features computed once;
+            # the proposals a' are K uniform actions (and K of pi(s) and K of pi(s_n) for the released CQL form)
+            proposed_actions = th.rand(self.cql_n_actions, n_batch, action_dim, device=self.device) * 2 - 1
+            log_density: float | th.Tensor = uniform_log_density(action_dim)
+            if policy_proposals:
+                with th.no_grad():
+                    policy_actions, policy_log_prob = self._sample_policy(data.observations, data.next_observations)
+                proposed_actions = th.cat([proposed_actions, policy_actions])
+                log_density = th.cat([th.full_like(policy_log_prob[: self.cql_n_actions], log_density), policy_log_prob])
             embedding = self.critic.embed(data.observations)
             pieces = [(embedding, data.actions)]
             if needs_uniform:
-                pieces += [(embedding, uniform_actions[k]) for k in range(self.cql_n_actions)]
+                pieces += [(embedding, proposed_actions[k]) for k in range(n_proposed)]
             if needs_next_features:
                 pieces.append((self.critic.embed(data.next_observations), next_actions))
             q_all, phi_all = self.critic.q_and_features(th.cat([p[0] for p in pieces]), th.cat([p[1] for p in pieces]))
             q_chunks, phi_chunks = q_all.split(n_batch, dim=1), phi_all.split(n_batch, dim=1)
             q_data, phi_data = q_chunks[0], phi_chunks[0]
-            q_uniform = th.stack(q_chunks[1 : 1 + self.cql_n_actions], dim=1) if needs_uniform else None
+            q_proposed = th.stack(q_chunks[1 : 1 + n_proposed], dim=1) if needs_uniform else None
             phi_uniform = phi_chunks[1] if needs_uniform else None
             phi_next = phi_chunks[-1] if needs_next_features else None
 
@@ -368,17 +404,13 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
             td_loss = 0.5 * ((q_data.unsqueeze(-1) - target_q.unsqueeze(0)) ** 2).mean(dim=(1, 2)).sum()
             critic_loss = td_loss
             cql_loss = ntk_loss = dr3_loss = th.zeros((), device=self.device)
+            cql_weight = th.ones((), device=self.device)
             if self.cql_alpha > 0:
-                assert q_uniform is not None
-                cql_loss = cql_penalty(
-                    q_uniform,
-                    uniform_actions,
-                    q_data,
-                    data.actions,
-                    mode=self.cql_mode,
-                    log_density=uniform_log_density(action_dim),
-                )
-                critic_loss = critic_loss + self.cql_alpha * cql_loss
+                assert q_proposed is not None
+                cql_loss = cql_penalty(q_proposed, proposed_actions, q_data, data.actions, self.cql_mode, log_density)
+                if self.cql_weight_optimizer is not None and self.log_cql_weight is not None:
+                    cql_weight = self._update_cql_weight(cql_loss.detach() / q_data.shape[0])
+                critic_loss = critic_loss + cql_weight * self.cql_alpha * cql_loss
             if self.ntk_coef > 0:
                 assert phi_next is not None and phi_uniform is not None
                 ntk_loss = ntk_penalty(phi_next, phi_uniform, mode=self.ntk_mode)
@@ -396,8 +428,13 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
             # the critic's weights are frozen so that the backward pass computes no gradient it would throw away
             self.critic.set_training_mode(False)
             with _requires_grad(self._critic_head_parameters, False):
-                q_pi = self.critic.q_and_features(embedding.detach(), actions_pi)[0]
-                actor_loss = (ent_coef * log_prob - q_pi.min(dim=0).values.unsqueeze(-1)).mean()
+                q_pi = self.critic.q_and_features(embedding.detach(), actions_pi)[0].min(dim=0).values.unsqueeze(-1)
+                actor_loss = (ent_coef * log_prob - q_pi).mean()
+                if self.actor_bc_coef > 0:
+                    n_demo = self.replay_buffer.last_demo_count  # type: ignore[attr-defined]
+                    bc_loss = ((self.actor(data.observations, deterministic=True) - data.actions) ** 2)[:n_demo]
+                    bc_loss = bc_loss.sum(dim=-1).mean() if n_demo > 0 else th.zeros((), device=self.device)
+                    actor_loss = actor_loss + self.actor_bc_coef * q_pi.abs().mean().detach() * bc_loss
                 self.actor.optimizer.zero_grad()
                 actor_loss.backward()
             self.critic.set_training_mode(True)
@@ -418,6 +455,10 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
                 "ent_coef": ent_coef,
                 "q_mean": q_data.mean(),
             }
+            if self.cql_weight_optimizer is not None:
+                step_stats["cql_weight"] = cql_weight
+            if self.actor_bc_coef > 0:
+                step_stats["actor_bc_loss"] = bc_loss
             if ent_coef_loss is not None:
                 step_stats["ent_coef_loss"] = ent_coef_loss
             for key, value in step_stats.items():
@@ -430,6 +471,39 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
             with th.no_grad():
                 self.logger.record("train/q_max", q_data.max().item())
                 self.logger.record("train/feature_dot_abs_mean", feature_dot_abs_mean(phi_data, phi_data).item())
+
+    def _sample_policy(self, observations: Any, next_observations: Any) -> tuple[th.Tensor, th.Tensor]:
+        """
+        ``cql_n_actions`` actions of ``pi(s)`` and as many of ``pi(s_n)`` with their log-probabilities (the released
+        code's CQL proposals).
+
+        :return: Actions ``(2K, B, action_dim)`` and log-probabilities ``(2K, B)``
+        """
+        actions, log_probs = [], []
+        for obs in (observations, next_observations):
+            mean, log_std, _ = self.actor.get_action_dist_params(obs)
+            k, (batch, action_dim) = self.cql_n_actions, mean.shape
+            # SB3's distributions take (batch, action_dim): the K samples of a state go in as K batches
+            action, log_prob = self.actor.action_dist.log_prob_from_params(mean.repeat(k, 1), log_std.repeat(k, 1))
+            actions.append(action.reshape(k, batch, action_dim))
+            log_probs.append(log_prob.reshape(k, batch))
+        return th.cat(actions), th.cat(log_probs)
+
+    def _update_cql_weight(self, penalty_per_critic: th.Tensor) -> th.Tensor:
+        """
+        One step of the CQL Lagrange multiplier (the released code's ``target_q_gap``): it grows while the penalty
+        of a critic, times ``cql_alpha``, exceeds ``cql_target_gap`` and shrinks below it.
+
+        :param penalty_per_critic: The CQL penalty averaged over critics (no gradient)
+        :return: The multiplier before the step (no gradient), clipped to ``[0, 1e6]``
+        """
+        assert self.log_cql_weight is not None and self.cql_weight_optimizer is not None and self.cql_target_gap is not None
+        cql_weight = self.log_cql_weight.exp().clamp(0.0, 1e6)
+        weight_loss = -(cql_weight * (self.cql_alpha * penalty_per_critic - self.cql_target_gap)).sum()
+        self.cql_weight_optimizer.zero_grad()
+        weight_loss.backward()
+        self.cql_weight_optimizer.step()
+        return cql_weight.detach().reshape(())
 
     def learn(
         self: SelfSimplifiedQ,
@@ -479,6 +553,9 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
             state_dicts.append("ent_coef_optimizer")
         else:
             saved_pytorch_variables = ["ent_coef_tensor"]
+        if self.cql_weight_optimizer is not None:
+            saved_pytorch_variables.append("log_cql_weight")
+            state_dicts.append("cql_weight_optimizer")
         return state_dicts, saved_pytorch_variables
 
 
