@@ -101,11 +101,27 @@ def test_cql_logsumexp_by_hand():
     assert value.item() == pytest.approx(expected)
 
 
+def test_cql_robomimic_by_hand():
+    # K=3 proposals for B=2 states (one uniform, one pi(s), one pi(s')), each with its own log-density, no -log K
+    q_sampled = th.tensor([[1.0, 0.0], [2.0, -1.0], [0.5, 4.0]])
+    log_density = th.tensor([[-math.log(4), -math.log(4)], [0.3, -0.2], [1.5, 0.1]])
+    q_data = th.tensor([0.5, 2.0])
+    per_state = [
+        math.log(math.exp(1.0 + math.log(4)) + math.exp(2.0 - 0.3) + math.exp(0.5 - 1.5)) - 0.5,
+        math.log(math.exp(0.0 + math.log(4)) + math.exp(-1.0 + 0.2) + math.exp(4.0 - 0.1)) - 2.0,
+    ]
+    value = cql_penalty(q_sampled, th.zeros(3, 2, 2), q_data, th.zeros(2, 2), mode="robomimic", log_density=log_density)
+    assert value.item() == pytest.approx(sum(per_state) / 2)
+    # the same samples under "logsumexp" differ by exactly log K
+    averaged = cql_penalty(q_sampled, th.zeros(3, 2, 2), q_data, th.zeros(2, 2), mode="logsumexp", log_density=log_density)
+    assert value.item() - averaged.item() == pytest.approx(math.log(3))
+
+
 def test_cql_ensemble_and_gradients():
     q_sampled = th.randn(2, 3, 4, requires_grad=True)  # 2 critics, K=3, B=4
     q_data = th.randn(2, 4, requires_grad=True)
     sampled, data_actions = th.rand(3, 4, 2) * 2 - 1, th.rand(4, 2) * 2 - 1
-    for mode in ("weighted", "logsumexp"):
+    for mode in ("weighted", "logsumexp", "robomimic"):
         total = cql_penalty(q_sampled, sampled, q_data, data_actions, mode=mode)
         members = sum(cql_penalty(q_sampled[i], sampled, q_data[i], data_actions, mode=mode) for i in range(2))
         assert total.item() == pytest.approx(members.item(), rel=1e-5)

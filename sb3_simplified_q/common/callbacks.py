@@ -24,7 +24,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from tqdm.auto import tqdm
 
-from sb3_simplified_q.common.diagnostics import critic_diagnostics, sample_state_actions
+from sb3_simplified_q.common.diagnostics import critic_diagnostics, policy_diagnostics, sample_state_actions
 
 #: Columns of the episode log written by ``EpisodeLogCallback``
 EPISODE_LOG_FIELDS = ("episode", "timesteps", "success", "p_stop", "return", "length", "time")
@@ -181,17 +181,22 @@ class CriticDiagnosticsCallback(BaseCallback):
     :param freq: Number of calls between two measurements
     :param n_pairs: Number of state-action pairs drawn from the replay buffer
     :param seed: Seed of the draws (the same pairs while the buffer does not change)
+    :param policy_pairs: Demo-store pairs for ``policy_diagnostics`` (per-dimension demo-action error, critic
+        action-gradient alignment, Q of data, policy and uniform actions, entropy coefficient), logged under
+        ``diag/`` (per-dimension entries as ``diag/<name>_<dim>``); 0 turns them off
     :param verbose: Verbosity level
     """
 
-    def __init__(self, freq: int = 1000, n_pairs: int = 512, seed: int = 0, verbose: int = 0):
+    def __init__(self, freq: int = 1000, n_pairs: int = 512, seed: int = 0, policy_pairs: int = 512, verbose: int = 0):
         super().__init__(verbose)
         if freq < 1:
             raise ValueError(f"freq must be at least 1, got {freq}")
         self.freq = freq
         self.n_pairs = n_pairs
         self.seed = seed
+        self.policy_pairs = policy_pairs
         self.last: dict[str, float] = {}
+        self.last_policy: dict[str, Any] = {}
 
     def _on_step(self) -> bool:
         critic = getattr(self.model, "critic", None)
@@ -200,7 +205,16 @@ class CriticDiagnosticsCallback(BaseCallback):
             self.last = critic_diagnostics(critic, observations, actions, gamma=self.model.gamma)
             for key, value in self.last.items():
                 self.logger.record(f"diagnostics/{key}", value)
+            if self.policy_pairs and getattr(self.model.replay_buffer, "demo_size", lambda: 0)() > 0:
+                self.last_policy = self._policy_diagnostics()
+                for key, value in self.last_policy.items():
+                    for name, entry in (enumerate(value) if np.ndim(value) else [(None, value)]):
+                        self.logger.record(f"diag/{key}" if name is None else f"diag/{key}_{name}", float(entry))
         return True
+
+    def _policy_diagnostics(self) -> dict[str, Any]:
+        observations, actions = sample_state_actions(self.model.replay_buffer, self.policy_pairs, seed=self.seed, offline=True)
+        return policy_diagnostics(self.model, observations, actions)
 
 
 def _write_atomic(path: str, text: str) -> None:

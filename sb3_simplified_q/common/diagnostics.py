@@ -145,6 +145,67 @@ def critic_diagnostics(critic: Any, observations: Any, actions: th.Tensor, gamma
     }
 
 
+def policy_diagnostics(model: Any, observations: Any, actions: th.Tensor, n_uniform: int = 1, seed: int = 0) -> dict[str, Any]:
+    """
+    Why a policy fails to imitate or improve on the data, on fixed (demo) state-action pairs:
+
+    - ``action_error``: per action dimension, the mean squared error of the deterministic policy action ``pi(s)``
+      against the data action (in [-1, 1] units);
+    - ``grad_alignment``: per action dimension, the fraction of states where the critic's action gradient
+      ``dQ/da`` at ``pi(s)`` (ensemble minimum, as the actor's loss) points toward the data action, i.e. has the
+      sign of ``a - pi(s)`` (states where the two agree to 1e-3 are left out; NaN where none is left);
+    - ``grad_magnitude``: per dimension, the mean ``|dQ/da|`` at ``pi(s)``;
+    - ``q_data``, ``q_pi``, ``q_uniform``: mean ensemble-minimum Q of the data actions, of ``pi(s)`` and of
+      ``n_uniform`` uniform actions per state;
+    - ``ent_coef``: the current entropy coefficient (when the model has one).
+
+    :param model: A model of the package with ``actor`` (or ``policy.actor``) and, for the critic entries, ``critic``
+    :param observations: Observations as the replay buffer gives them
+    :param actions: Data actions in [-1, 1], shape ``(B, action_dim)``
+    :param n_uniform: Uniform actions per state for ``q_uniform``
+    :param seed: Seed of the uniform actions
+    :return: Per-dimension arrays ``(action_dim,)`` and scalars
+    """
+    actor = model.policy.actor
+    with _eval_mode(actor):
+        policy_actions = actor(observations, deterministic=True)
+    result: dict[str, Any] = {"action_error": ((policy_actions - actions) ** 2).mean(dim=0).cpu().numpy()}
+    critic = getattr(model, "critic", None)
+    if critic is not None:
+        training = critic.training
+        critic.train(False)
+        try:
+            embedding = critic.embed(observations).detach()
+            probe_actions = policy_actions.detach().clone().requires_grad_(True)
+            q_pi = critic.q_and_features(embedding, probe_actions)[0].min(dim=0).values
+            (grad,) = th.autograd.grad(q_pi.sum(), probe_actions)
+            with th.no_grad():
+                q_data = critic.q_and_features(embedding, actions)[0].min(dim=0).values
+                generator = th.Generator(device="cpu").manual_seed(seed)
+                uniform = th.rand((n_uniform, *actions.shape), generator=generator).to(actions.device) * 2 - 1
+                q_uniform = th.stack([critic.q_and_features(embedding, u)[0].min(dim=0).values for u in uniform])
+        finally:
+            critic.train(training)
+        direction = actions - policy_actions.detach()
+        counted = direction.abs() > 1e-3
+        agrees = (th.sign(grad) == th.sign(direction)) & counted
+        with np.errstate(invalid="ignore", divide="ignore"):
+            alignment = agrees.sum(dim=0).cpu().numpy() / counted.sum(dim=0).cpu().numpy()
+        result.update(
+            grad_alignment=alignment,
+            grad_magnitude=grad.abs().mean(dim=0).cpu().numpy(),
+            q_data=q_data.mean().item(),
+            q_pi=q_pi.mean().item(),
+            q_uniform=q_uniform.mean().item(),
+        )
+    log_ent_coef = getattr(model, "log_ent_coef", None)
+    if log_ent_coef is not None:
+        result["ent_coef"] = float(th.exp(log_ent_coef.detach()).item())
+    elif getattr(model, "ent_coef_tensor", None) is not None:
+        result["ent_coef"] = float(model.ent_coef_tensor.item())
+    return result
+
+
 def action_histograms(
     actions: np.ndarray, bins: int = 21, low: float = -1.0, high: float = 1.0
 ) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,74 @@
+"""
+Aggregate the records of ``scripts/study.py`` over seeds: for each configuration and evaluation point, the success
+and P-stop rates over seeds as IQM and mean with 95% stratified bootstrap CIs (rliable), and the pooled success over
+all evaluation attempts with its Wilson 95% interval.
+
+    python scripts/study_report.py results/study/records.jsonl [--names sq bc] [--min-seeds 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from collections import defaultdict
+
+import numpy as np
+
+from sb3_simplified_q.common.aggregation import aggregate_scores
+
+
+def wilson(successes: float, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion."""
+    if n == 0:
+        return float("nan"), float("nan")
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return centre - half, centre + half
+
+
+def read_records(paths: list[str]) -> list[dict]:
+    records = []
+    for path in paths:
+        with open(path) as file:
+            records += [json.loads(line) for line in file if line.strip()]
+    return records
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("records", nargs="+")
+    parser.add_argument("--names", nargs="*", default=None, help="Configurations to report (default: all)")
+    parser.add_argument("--min-seeds", type=int, default=1)
+    args = parser.parse_args(argv)
+    groups: dict[tuple, dict[int, dict]] = defaultdict(dict)
+    for record in read_records(args.records):
+        if args.names and record["name"] not in args.names:
+            continue
+        key = (record["name"], record["env"], record["phase"], record["offline_steps"], record["attempts"])
+        groups[key][record["seed"]] = record  # a rerun of a seed replaces the earlier record
+    for key in sorted(groups, key=lambda k: (k[0], k[1], k[2] != "offline", k[3], k[4])):
+        runs = groups[key]
+        if len(runs) < args.min_seeds:
+            continue
+        name, env, phase, offline_steps, attempts = key
+        seeds = sorted(runs)
+        success = np.array([[runs[s]["success"]] for s in seeds])
+        p_stop = np.array([[runs[s]["p_stop"]] for s in seeds])
+        stats = aggregate_scores({"success": success, "p_stop": p_stop}, reps=2000)
+        n_eval = 50 * len(seeds)
+        low, high = wilson(float(success.sum()) * 50, n_eval)
+        s, p = stats["success"], stats["p_stop"]
+        train = [runs[x]["train_success"] for x in seeds if runs[x].get("train_success") is not None]
+        train_text = f" train_success_mean={np.mean(train):.2f}" if train else ""
+        print(
+            f"[report] {name} {env} {phase} offline={offline_steps} attempts={attempts} seeds={seeds} "
+            f"success IQM {s['iqm']:.2f} [{s['iqm_ci'][0]:.2f}, {s['iqm_ci'][1]:.2f}] mean {s['mean']:.2f} "
+            f"(per seed {' '.join(f'{v:.2f}' for v in success[:, 0])}; pooled 95% {low:.2f}-{high:.2f}) "
+            f"p_stop mean {p['mean']:.2f} [{p['mean_ci'][0]:.2f}, {p['mean_ci'][1]:.2f}]{train_text}"
+        )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,73 @@
+"""policy_diagnostics against values computed by hand on a critic with a known action gradient."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch as th
+from torch import nn
+
+from sb3_simplified_q.common.diagnostics import policy_diagnostics
+
+
+class FixedActor(nn.Module):
+    """Deterministic action: the observation's first two entries."""
+
+    def forward(self, obs: th.Tensor, deterministic: bool = True) -> th.Tensor:
+        return obs[:, :2]
+
+
+class QuadraticCritic(nn.Module):
+    """Two critics ``Q_i(s, a) = -||a - c_i(s)||^2 + i`` with ``c(s)`` the observation's last two entries."""
+
+    def embed(self, obs: th.Tensor) -> th.Tensor:
+        return obs
+
+    def q_and_features(self, embedding: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        centre = embedding[:, 2:]
+        q = -((actions - centre) ** 2).sum(dim=-1)
+        return th.stack([q, q + 1.0]), th.stack([actions, actions])
+
+
+def make_model(log_ent_coef: float | None = None) -> SimpleNamespace:
+    model = SimpleNamespace(policy=SimpleNamespace(actor=FixedActor()), critic=QuadraticCritic())
+    if log_ent_coef is not None:
+        model.log_ent_coef = th.tensor([log_ent_coef])
+    return model
+
+
+def test_policy_diagnostics_by_hand():
+    # state k: policy action p_k (first two entries), critic optimum c_k (last two entries)
+    obs = th.tensor(
+        [
+            [0.0, 0.0, 0.5, -0.5],  # optimum up in x, down in y
+            [0.2, 0.2, 0.0, 0.6],  # optimum down in x, up in y
+            [-0.4, 0.1, -0.1, 0.1],  # up in x, y exactly at the optimum
+        ]
+    )
+    # data actions: agree with the critic's optimum in x for states 0 and 2, disagree for state 1; y toward the data
+    # in state 0, away from it in state 1 (data y below the policy while the optimum is above), at it in state 2
+    data = th.tensor([[0.9, -0.9], [0.5, 0.0], [0.0, 0.1]])
+    out = policy_diagnostics(make_model(log_ent_coef=np.log(0.25)), obs, data, n_uniform=4)
+    policy = obs[:, :2]
+    np.testing.assert_allclose(out["action_error"], ((policy - data) ** 2).mean(dim=0).numpy(), rtol=1e-6)
+    # dQ/da = -2 (p - c): x signs +, -, +; data - p signs in x: +, +, +  -> agree in states 0 and 2: 2/3
+    # y: gradient -, +, 0; data - p: -, -, 0 (left out) -> agree in state 0 only: 1/2
+    np.testing.assert_allclose(out["grad_alignment"], [2 / 3, 1 / 2])
+    grad = -2 * (policy - obs[:, 2:])
+    np.testing.assert_allclose(out["grad_magnitude"], grad.abs().mean(dim=0).numpy(), rtol=1e-6)
+    # ensemble minimum is the first critic
+    assert out["q_data"] == pytest.approx((-((data - obs[:, 2:]) ** 2).sum(dim=-1)).mean().item())
+    assert out["q_pi"] == pytest.approx((-((policy - obs[:, 2:]) ** 2).sum(dim=-1)).mean().item())
+    # uniform actions in [-1, 1]^2 against optima within [-0.6, 0.6]^2: Q in [-2 * 1.6^2, 0]
+    assert -2 * 1.6**2 <= out["q_uniform"] <= 0.0
+    assert out["ent_coef"] == pytest.approx(0.25)
+
+
+def test_policy_diagnostics_without_critic():
+    model = SimpleNamespace(policy=SimpleNamespace(actor=FixedActor()))
+    out = policy_diagnostics(model, th.zeros(2, 4), th.ones(2, 2))
+    np.testing.assert_allclose(out["action_error"], [1.0, 1.0])
+    assert "grad_alignment" not in out and "ent_coef" not in out
