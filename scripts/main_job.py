@@ -1,7 +1,9 @@
 """
-The main job (``make run``): Simplified Q, offline then online, on ``VacuumGrasp-v0`` (wrist-camera images) at CPU scale.
+The main job (``make run``): Simplified Q, offline then online, on the vacuum-grasping env at CPU scale. By default
+it runs the privileged-state mode (``VacuumGraspState-v0``); ``--obs-mode image`` runs the wrist-camera images
+(``VacuumGrasp-v0``), which do not learn to grasp inside the CPU budget (see ``docs/zoo_and_main_job.md``).
 
-1. records 50 scripted demos into ``demos/VacuumGrasp-v0_50.hdf5`` unless the file is there;
+1. records 50 scripted demos into ``demos/<env id>_50.hdf5`` unless the file is there;
 2. trains Simplified Q offline on them, then online for a number of attempts, with a progress bar and atomic
    checkpoints (``--resume`` continues an interrupted run from the newest one);
 3. evaluates the final policy over 50 attempts (deterministic actions, seeds unseen in training);
@@ -9,8 +11,9 @@ The main job (``make run``): Simplified Q, offline then online, on ``VacuumGrasp
    ``progress.csv``, ``learning_curve.png``, the diagnostic figures and ``summary.json`` (success and P-stop
    rates, wall times).
 
-The defaults below finish in about 7 minutes on 2 CPU cores (the budget is 20); every one can be changed on the
-command line.
+The settings are those of the learning study (``docs/results.md``); every one can be changed on the command line.
+``summary.json`` and ``config.json`` record the env id, its keyword arguments and the algorithm, so
+``python scripts/evaluate.py --algo simplified_q --model <out>/model.zip --env <env id> --n 50`` re-evaluates it.
 """
 
 from __future__ import annotations
@@ -48,23 +51,28 @@ from sb3_simplified_q.common.evaluation import evaluate_policy_success
 from sb3_simplified_q.common.plotting import diagnostic_figures, learning_curves_from_logs
 from sb3_simplified_q.envs import ensure_demos
 
-ENV_ID = "VacuumGrasp-v0"
 EPISODE_STEPS = 60
 #: Evaluation attempt k is reset with EVAL_SEED + k: seeds the training attempts do not use
 EVAL_SEED = 1_000_000
-#: CPU-scale hyperparameters of Simplified Q (the paper's are in zoo_configs/simplified_q.yml)
+#: Observation mode -> registered env id and its keyword arguments
+ENVS: dict[str, tuple[str, dict[str, Any]]] = {
+    "state": ("VacuumGraspState-v0", {"obs_mode": "state"}),
+    "image": ("VacuumGrasp-v0", {"obs_mode": "image"}),
+}
+#: CPU-scale hyperparameters of Simplified Q shared by both modes (the paper's are in zoo_configs/simplified_q.yml)
 CPU_HYPERPARAMS: dict[str, Any] = {
     "learning_rate": 3e-4,
-    "online_learning_rate": 3e-4,  # the paper's online rate for an encoder trained end to end
-    "batch_size": 128,  # 64 demo + 64 online transitions online
+    "online_learning_rate": 3e-4,  # the paper's online rate without a frozen encoder
+    "batch_size": 256,  # 128 demo + 128 online transitions online
     "buffer_size": 100_000,
     "train_freq": (1, "episode"),
-    "gradient_steps": 20,
+    "gradient_steps": 60,  # the paper's 60 updates after every attempt
     "n_steps": 3,
     "ent_coef": "auto_0.01",  # SAC's initial 1.0 decays too slowly in a short run: its exploration P-stops the arm
     "gamma": 0.99,
     "cql_alpha": 1.0,
     "ntk_coef": 0.2,
+    "actor_bc_coef": 0.4,  # not in the paper: without it the critic gives the actor no direction (docs/results.md)
     "stats_window_size": 10,
     "policy_kwargs": {
         "net_arch": {"pi": [64, 64], "qf": [256, 256]},
@@ -72,34 +80,52 @@ CPU_HYPERPARAMS: dict[str, Any] = {
         "critic_activation_fn": nn.ReLU,
     },
 }
+#: Per-mode changes: the image agent trains its encoders end to end, so its updates cost far more
+MODE_HYPERPARAMS: dict[str, dict[str, Any]] = {"state": {}, "image": {"batch_size": 128, "gradient_steps": 20}}
+#: Per-mode defaults of the phases (offline gradient steps, online attempts)
+MODE_PHASES: dict[str, tuple[int, int]] = {"state": (5000, 200), "image": (1200, 40)}
+
+
+def hyperparameters(obs_mode: str) -> dict[str, Any]:
+    """The algorithm's keyword arguments of an observation mode."""
+    return {**CPU_HYPERPARAMS, **MODE_HYPERPARAMS[obs_mode]}
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default="results/main_job", help="Results folder")
-    parser.add_argument("--demos", default=f"demos/{ENV_ID}_50.hdf5", help="Demo file (recorded when missing)")
+    parser.add_argument("--obs-mode", default="state", choices=sorted(ENVS), help="Privileged state or wrist images")
+    parser.add_argument("--demos", default=None, help="Demo file, recorded when missing (default demos/<env id>_50.hdf5)")
     parser.add_argument("--n-demos", type=int, default=50, help="Number of demos to record when the file is missing")
-    parser.add_argument("--offline-steps", type=int, default=1200, help="Gradient steps of the offline phase")
-    parser.add_argument("--episodes", type=int, default=40, help="Online attempts (60 steps each at most)")
+    parser.add_argument("--offline-steps", type=int, default=None, help="Offline gradient steps (state 5000, image 1200)")
+    parser.add_argument("--episodes", type=int, default=None, help="Online attempts of 60 steps at most (state 200, image 40)")
     parser.add_argument("--eval-episodes", type=int, default=50, help="Evaluation attempts of the final policy")
     parser.add_argument("--seed", type=int, default=0, help="Seed of the run")
     parser.add_argument("--checkpoint-freq", type=int, default=600, help="Training steps between two checkpoints")
     parser.add_argument("--resume", action="store_true", help="Continue from the newest checkpoint in --out")
     parser.add_argument("--threads", type=int, default=1, help="PyTorch threads (1 is fastest on a shared machine)")
     parser.add_argument("--no-progress", action="store_true", help="Hide the progress bar")
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    args.env_id = ENVS[args.obs_mode][0]
+    default_offline, default_episodes = MODE_PHASES[args.obs_mode]
+    args.offline_steps = default_offline if args.offline_steps is None else args.offline_steps
+    args.episodes = default_episodes if args.episodes is None else args.episodes
+    args.demos = args.demos or f"demos/{args.env_id}_50.hdf5"
+    return args
 
 
-def make_env(seed: int) -> gym.Env:
-    env = Monitor(gym.make(ENV_ID))
-    env.reset(seed=seed)
+def make_env(obs_mode: str, seed: int | None = None) -> gym.Env:
+    env_id, env_kwargs = ENVS[obs_mode]
+    env = Monitor(gym.make(env_id, **env_kwargs))
+    if seed is not None:
+        env.reset(seed=seed)
     return env
 
 
 def train(args: argparse.Namespace, out: str) -> tuple[SimplifiedQ, dict[str, float]]:
     """Offline then online training; the model after the offline phase is saved as ``model_offline.zip``."""
     checkpoints = os.path.join(out, "checkpoints")
-    env = make_env(args.seed)
+    env = make_env(args.obs_mode, args.seed)
     if args.resume and os.path.isdir(checkpoints):
         model = resume_from(checkpoints, env=env)
         print(f"Resumed from {checkpoints}: {model._offline_steps_done} offline steps, {model.num_timesteps} env steps")
@@ -110,7 +136,7 @@ def train(args: argparse.Namespace, out: str) -> tuple[SimplifiedQ, dict[str, fl
             demos=os.path.abspath(args.demos),  # the saved models find their demos from any folder
             offline_gradient_steps=args.offline_steps,
             seed=args.seed,
-            **CPU_HYPERPARAMS,
+            **hyperparameters(args.obs_mode),
         )
     model.set_logger(configure(out, ["csv"]))
     callbacks = [
@@ -161,20 +187,20 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     load_start = os.getloadavg()[0]
 
     demo_start = time.time()
-    ensure_demos(args.demos, ENV_ID, n=args.n_demos, seed=0)
+    env_id, env_kwargs = ENVS[args.obs_mode]
+    ensure_demos(args.demos, env_id, env_kwargs, n=args.n_demos, seed=0)
     demo_s = time.time() - demo_start
 
-    config = {"env_id": ENV_ID, "algo": "simplified_q", **vars(args), **CPU_HYPERPARAMS}
-    config["policy_kwargs"] = {
-        key: getattr(value, "__name__", value) for key, value in CPU_HYPERPARAMS["policy_kwargs"].items()
-    }
+    algo_kwargs = hyperparameters(args.obs_mode)
+    config = {"env_id": env_id, "env_kwargs": env_kwargs, "algo": "simplified_q", **vars(args), **algo_kwargs}
+    config["policy_kwargs"] = {key: getattr(value, "__name__", value) for key, value in algo_kwargs["policy_kwargs"].items()}
     with open(os.path.join(out, "config.json"), "w") as file:
         json.dump(config, file, indent=2, default=str)
 
     model, times = train(args, out)
 
     eval_start = time.time()
-    eval_env = gym.make(ENV_ID)
+    eval_env = gym.make(env_id, **env_kwargs)
     try:
         results = evaluate_policy_success(model, eval_env, n_episodes=args.eval_episodes, seed=EVAL_SEED)
     finally:
@@ -185,8 +211,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     rows = read_episode_log(os.path.join(out, "episodes.csv"))
     last = rows[-10:]
     summary = {
-        "env_id": ENV_ID,
+        "env_id": env_id,
+        "env_kwargs": env_kwargs,
         "algo": "simplified_q",
+        "evaluate_command": f"python scripts/evaluate.py --algo simplified_q --model {os.path.join(out, 'model.zip')} "
+        f"--env {env_id} --n {args.eval_episodes}",
         "seed": args.seed,
         "success_rate": results["success_rate"],
         "p_stop_rate": results["p_stop_rate"],
@@ -217,7 +246,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     with open(summary_path, "w") as file:
         json.dump(summary, file, indent=2)
     print(
-        f"\nSimplified Q on {ENV_ID}: success rate {summary['success_rate']:.0%}, P-stop rate {summary['p_stop_rate']:.0%} "
+        f"\nSimplified Q on {env_id}: success rate {summary['success_rate']:.0%}, P-stop rate {summary['p_stop_rate']:.0%} "
         f"over {args.eval_episodes} attempts; wall time {summary['wall_time_s'] / 60:.1f} min"
     )
     print(f"Results in {out}:")

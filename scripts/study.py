@@ -22,13 +22,13 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 import gymnasium as gym
 import torch as th
-from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import configure
 from torch import nn
 
 import sb3_simplified_q.envs  # noqa: F401 - registers the envs
 from sb3_simplified_q import ALGOS
-from sb3_simplified_q.common.evaluation import evaluate_policy_success
+from sb3_simplified_q.common.callbacks import HeldOutEvalCallback
+from sb3_simplified_q.common.diagnostics import policy_diagnostics, sample_state_actions
 from sb3_simplified_q.envs import ensure_demos
 
 EVAL_SEED = 1_000_000
@@ -54,32 +54,13 @@ BASE_KWARGS: dict[str, Any] = {
 BC_KEYS = ("learning_rate", "batch_size", "buffer_size")
 
 
-class OnlineStudyCallback(BaseCallback):
-    """
-    Counts online attempts (with their success and P-stop), evaluates the policy every ``eval_every`` attempts
-    (after that attempt's gradient steps) and stops training after ``n_episodes`` attempts.
-    """
+def _fmt(value: float | None, digits: int = 1) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
 
-    def __init__(self, n_episodes: int, eval_every: int, evaluate: Any):
-        super().__init__()
-        self.n_episodes, self.eval_every, self.evaluate = n_episodes, eval_every, evaluate
-        self.episodes, self.successes, self.p_stops = 0, [], []
-        self.stop = False
 
-    def _on_rollout_start(self) -> None:
-        if self.episodes > 0 and self.episodes % self.eval_every == 0 and self.episodes < self.n_episodes:
-            self.evaluate(self.episodes, self.successes[-self.eval_every :], self.p_stops[-self.eval_every :])
-        self.stop = self.episodes >= self.n_episodes
-
-    def _on_step(self) -> bool:
-        if self.stop:
-            return False
-        for done, info in zip(self.locals["dones"], self.locals["infos"]):
-            if done:
-                self.episodes += 1
-                self.successes.append(bool(info.get("is_success", False)))
-                self.p_stops.append(bool(info.get("p_stop", False)))
-        return True
+def _mean2(values: list[float] | None) -> float | None:
+    """Mean of the first two entries (the x and y speeds of the grasping env)."""
+    return None if values is None else (values[0] + values[1]) / 2
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -131,9 +112,11 @@ def main(argv: list[str] | None = None) -> None:
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     start = time.time()
 
-    def evaluate(phase: str, offline_steps: int, attempts: int, train_success: list[bool], train_p_stop: list[bool]) -> None:
-        result = evaluate_policy_success(model, eval_env, n_episodes=args.eval_episodes, seed=EVAL_SEED)
-        stats = {key: value for key, value in model.logger.name_to_value.items() if key.startswith("train/")}
+    def record_eval(phase: str, offline_steps: int, result: dict[str, Any]) -> None:
+        diag = {}
+        if model.replay_buffer.demo_size() > 0:
+            observations, actions = sample_state_actions(model.replay_buffer, n=1000, seed=0, offline=True)
+            diag = policy_diagnostics(model, observations, actions)
         record = {
             "name": args.name,
             "algo": args.algo,
@@ -141,14 +124,13 @@ def main(argv: list[str] | None = None) -> None:
             "seed": args.seed,
             "phase": phase,
             "offline_steps": offline_steps,
-            "attempts": attempts,
+            "attempts": result["episodes"],
             "success": result["success_rate"],
             "p_stop": result["p_stop_rate"],
             "mean_return": result["mean_return"],
-            "train_success": sum(train_success) / len(train_success) if train_success else None,
-            "train_p_stop": sum(train_p_stop) / len(train_p_stop) if train_p_stop else None,
-            "q_mean": stats.get("train/q_mean"),
-            "ent_coef": stats.get("train/ent_coef"),
+            "train_success": result["train_success_rate"],
+            "train_p_stop": result["train_p_stop_rate"],
+            **{key: value.tolist() if hasattr(value, "tolist") else value for key, value in diag.items()},
             "wall_s": round(time.time() - start, 1),
             "kwargs": args.kwargs,
         }
@@ -156,27 +138,33 @@ def main(argv: list[str] | None = None) -> None:
             file.write(json.dumps(record) + "\n")
         extra = "" if record["train_success"] is None else f" train_success={record['train_success']:.2f}"
         print(
-            f"[study] {args.name} seed={args.seed} {phase} offline={offline_steps} attempts={attempts} "
+            f"[study] {args.name} seed={args.seed} {phase} offline={offline_steps} attempts={record['attempts']} "
             f"success={record['success']:.2f} p_stop={record['p_stop']:.2f} return={record['mean_return']:.1f}{extra} "
-            f"q={record['q_mean']} ent={record['ent_coef']} wall={record['wall_s']}s",
+            f"q_data/pi/uniform={_fmt(record.get('q_data'))}/{_fmt(record.get('q_pi'))}/{_fmt(record.get('q_uniform'))} "
+            f"ent={_fmt(record.get('ent_coef'), 3)} action_mse={_fmt(sum(record['action_error']), 3)} "
+            f"align_xy={_fmt(_mean2(record.get('grad_alignment')))} wall={record['wall_s']}s",
             flush=True,
         )
 
     evals = sorted(set(args.offline_evals or [args.offline_steps]))
     done = 0
+    callback = HeldOutEvalCallback(
+        eval_env,
+        eval_every=args.eval_every,
+        n_eval_episodes=args.eval_episodes,
+        seed=EVAL_SEED,
+        max_episodes=args.episodes,
+        on_eval=lambda result: record_eval("online" if result["episodes"] > 0 else "offline", done, result),
+    )
+    callback.init_callback(model)
     for step in evals:
         if step > done:
             model.learn_offline(step - done) if args.algo != "bc" else model.learn(step - done)
             done = step
-        evaluate("offline", done, 0, [], [])
+        callback.evaluate()
     if args.episodes > 0 and args.algo != "bc":
-        model._offline_steps_done = max(model._offline_steps_done, done)
-        callback = OnlineStudyCallback(
-            args.episodes, args.eval_every, lambda k, s, p: evaluate("online", done, k, s, p)
-        )
         model.learn(total_timesteps=10 * 60 * args.episodes, callback=callback)
-        last = args.episodes % args.eval_every or args.eval_every
-        evaluate("online", done, callback.episodes, callback.successes[-last:], callback.p_stops[-last:])
+        callback.evaluate()
 
 
 if __name__ == "__main__":

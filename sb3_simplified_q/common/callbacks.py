@@ -217,6 +217,88 @@ class CriticDiagnosticsCallback(BaseCallback):
         return policy_diagnostics(self.model, observations, actions)
 
 
+class HeldOutEvalCallback(BaseCallback):
+    """
+    Online, every ``eval_every`` finished attempts (checked when a rollout starts, i.e. after the gradient steps that
+    followed the last attempt), evaluates the policy with ``evaluate_policy_success`` on held-out seeds and records
+    ``eval/success_rate`` and ``eval/p_stop_rate``; with ``max_episodes`` it stops training after that many attempts,
+    so that a run counts attempts as the paper does (a P-stop shortens an attempt).
+
+    :param eval_env: A Gymnasium env (not vectorised) for the evaluations
+    :param eval_every: Attempts between two evaluations (0: never during training)
+    :param n_eval_episodes: Attempts per evaluation
+    :param seed: Seed of the first evaluation attempt (attempt ``k`` uses ``seed + k``, the same at every evaluation)
+    :param max_episodes: Stop training after this many attempts (``None``: at ``total_timesteps`` as usual)
+    :param on_eval: Called with the record of each evaluation (``episodes``, ``success_rate``, ``p_stop_rate``,
+        ``train_success_rate`` and ``train_p_stop_rate`` over the attempts since the last evaluation)
+    :param verbose: Verbosity level
+    """
+
+    def __init__(
+        self,
+        eval_env: Any,
+        eval_every: int = 50,
+        n_eval_episodes: int = 50,
+        seed: int = 1_000_000,
+        max_episodes: int | None = None,
+        on_eval: Any = None,
+        verbose: int = 0,
+    ):
+        super().__init__(verbose)
+        if eval_every < 0 or n_eval_episodes < 1:
+            raise ValueError(f"Need eval_every >= 0 and n_eval_episodes >= 1, got {eval_every} and {n_eval_episodes}")
+        self.eval_env, self.eval_every, self.n_eval_episodes, self.seed = eval_env, eval_every, n_eval_episodes, seed
+        self.max_episodes, self.on_eval = max_episodes, on_eval
+        self.episodes = 0
+        self.successes: list[bool] = []
+        self.p_stops: list[bool] = []
+        self.history: list[dict[str, Any]] = []
+        self._last_eval = 0
+        self._stop = False
+
+    def evaluate(self) -> dict[str, Any]:
+        """Evaluate the policy now and record the result (also called by the user, e.g. after training)."""
+        from sb3_simplified_q.common.evaluation import evaluate_policy_success
+
+        result = evaluate_policy_success(self.model, self.eval_env, n_episodes=self.n_eval_episodes, seed=self.seed)
+        recent = slice(self._last_eval, None)
+        record = {
+            "episodes": self.episodes,
+            "success_rate": result["success_rate"],
+            "p_stop_rate": result["p_stop_rate"],
+            "mean_return": result["mean_return"],
+            "train_success_rate": float(np.mean(self.successes[recent])) if self.successes[recent] else None,
+            "train_p_stop_rate": float(np.mean(self.p_stops[recent])) if self.p_stops[recent] else None,
+        }
+        self._last_eval = self.episodes
+        self.history.append(record)
+        self.logger.record("eval/success_rate", record["success_rate"])
+        self.logger.record("eval/p_stop_rate", record["p_stop_rate"])
+        if self.on_eval is not None:
+            self.on_eval(record)
+        return record
+
+    def _on_rollout_start(self) -> None:
+        if _in_offline_phase(self):
+            return
+        due = self.eval_every > 0 and self.episodes > 0 and self.episodes % self.eval_every == 0
+        self._stop = self.max_episodes is not None and self.episodes >= self.max_episodes
+        if due and not self._stop and self._last_eval != self.episodes:
+            self.evaluate()
+
+    def _on_step(self) -> bool:
+        if self._stop:
+            return False
+        if _in_offline_phase(self):
+            return True
+        for done, info in zip(self.locals["dones"], self.locals["infos"]):
+            if done:
+                self.episodes += 1
+                self.successes.append(bool(info.get("is_success", False)))
+                self.p_stops.append(bool(info.get("p_stop", False)))
+        return True
+
+
 def _write_atomic(path: str, text: str) -> None:
     fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), prefix=f".{os.path.basename(path)}.")
     with os.fdopen(fd, "w") as file:
