@@ -42,13 +42,13 @@ from sb3_simplified_q.common.callbacks import (
     AtomicCheckpointCallback,
     CriticDiagnosticsCallback,
     EpisodeLogCallback,
+    HeldOutEvalCallback,
     ProgressBarCallback,
     read_episode_log,
     resume_from,
 )
 from sb3_simplified_q.common.diagnostics import sample_state_actions
-from sb3_simplified_q.common.evaluation import evaluate_policy_success
-from sb3_simplified_q.common.plotting import diagnostic_figures, learning_curves_from_logs
+from sb3_simplified_q.common.plotting import diagnostic_figures, learning_curves_from_logs, plot_evaluations
 from sb3_simplified_q.envs import ensure_demos
 
 EPISODE_STEPS = 60
@@ -99,7 +99,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--n-demos", type=int, default=50, help="Number of demos to record when the file is missing")
     parser.add_argument("--offline-steps", type=int, default=None, help="Offline gradient steps (state 5000, image 1200)")
     parser.add_argument("--episodes", type=int, default=None, help="Online attempts of 60 steps at most (state 200, image 40)")
-    parser.add_argument("--eval-episodes", type=int, default=50, help="Evaluation attempts of the final policy")
+    parser.add_argument("--eval-episodes", type=int, default=50, help="Attempts of each held-out evaluation")
+    parser.add_argument("--eval-every", type=int, default=50, help="Online attempts between two evaluations (0: none)")
     parser.add_argument("--seed", type=int, default=0, help="Seed of the run")
     parser.add_argument("--checkpoint-freq", type=int, default=600, help="Training steps between two checkpoints")
     parser.add_argument("--resume", action="store_true", help="Continue from the newest checkpoint in --out")
@@ -122,8 +123,12 @@ def make_env(obs_mode: str, seed: int | None = None) -> gym.Env:
     return env
 
 
-def train(args: argparse.Namespace, out: str) -> tuple[SimplifiedQ, dict[str, float]]:
-    """Offline then online training; the model after the offline phase is saved as ``model_offline.zip``."""
+def train(args: argparse.Namespace, out: str) -> tuple[SimplifiedQ, dict[str, float], list[dict[str, Any]]]:
+    """
+    Offline then online training; the model after the offline phase is saved as ``model_offline.zip``. Held-out
+    evaluations run after the offline phase, every ``--eval-every`` online attempts and at the end (the last is the
+    final result); a resumed run has those of its own process only.
+    """
     checkpoints = os.path.join(out, "checkpoints")
     env = make_env(args.obs_mode, args.seed)
     if args.resume and os.path.isdir(checkpoints):
@@ -139,7 +144,11 @@ def train(args: argparse.Namespace, out: str) -> tuple[SimplifiedQ, dict[str, fl
             **hyperparameters(args.obs_mode),
         )
     model.set_logger(configure(out, ["csv"]))
+    env_id, env_kwargs = ENVS[args.obs_mode]
+    eval_env = gym.make(env_id, **env_kwargs)
+    held_out = HeldOutEvalCallback(eval_env, args.eval_every, args.eval_episodes, EVAL_SEED, max_episodes=args.episodes)
     callbacks = [
+        held_out,
         EpisodeLogCallback(os.path.join(out, "episodes.csv")),
         CriticDiagnosticsCallback(freq=250, n_pairs=256),
         AtomicCheckpointCallback(args.checkpoint_freq, checkpoints),
@@ -156,21 +165,35 @@ def train(args: argparse.Namespace, out: str) -> tuple[SimplifiedQ, dict[str, fl
         model.save(offline_path)
     times["offline_s"] = time.time() - start
     start = time.time()
-    total_timesteps = args.episodes * EPISODE_STEPS
-    if model.num_timesteps < total_timesteps:
+    held_out.init_callback(model)
+    if model._episode_num == 0:
+        held_out.evaluate()  # the start of the learning curve: the policy after the offline phase
+    times["offline_eval_s"] = time.time() - start
+    start = time.time()
+    if model._episode_num < args.episodes:
         resumed = model.num_timesteps > 0
-        model.learn(total_timesteps - model.num_timesteps, callback=callbacks, reset_num_timesteps=not resumed)
+        # at most 60 steps an attempt: the callback stops after args.episodes attempts (a P-stop shortens one)
+        remaining = (args.episodes - model._episode_num) * EPISODE_STEPS
+        model.learn(remaining, callback=callbacks, reset_num_timesteps=not resumed)
     times["online_s"] = time.time() - start
     model.save(os.path.join(out, "model.zip"))
+    start = time.time()
+    held_out.evaluate()
+    times["eval_s"] = time.time() - start
     env.close()
-    return model, times
+    eval_env.close()
+    return model, times, held_out.history
 
 
-def figures(model: SimplifiedQ, out: str) -> list[str]:
-    """The learning curve and, on 512 stored state-action pairs, the diagnostics after the offline and online phases."""
+def figures(model: SimplifiedQ, out: str, evaluations: list[dict[str, Any]]) -> list[str]:
+    """
+    The learning curves (training attempts per block of 10, and the held-out evaluations from the offline phase on)
+    and, on 512 stored state-action pairs, the diagnostics after the offline and online phases.
+    """
     rows = read_episode_log(os.path.join(out, "episodes.csv"))
     block = 10 if len(rows) >= 10 else 1  # the paper's rate per 10 episodes, unless the run is shorter
     paths = [learning_curves_from_logs({"Simplified Q": [rows]}, os.path.join(out, "learning_curve.png"), block)]
+    paths.append(plot_evaluations(evaluations, os.path.join(out, "eval_curve.png")))
     observations, actions = sample_state_actions(model.replay_buffer, n=512, seed=0)
     offline_model = SimplifiedQ.load(os.path.join(out, "model_offline.zip"), device=model.device)
     models = {"after offline": offline_model, "after online": model}
@@ -197,16 +220,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     with open(os.path.join(out, "config.json"), "w") as file:
         json.dump(config, file, indent=2, default=str)
 
-    model, times = train(args, out)
-
-    eval_start = time.time()
-    eval_env = gym.make(env_id, **env_kwargs)
-    try:
-        results = evaluate_policy_success(model, eval_env, n_episodes=args.eval_episodes, seed=EVAL_SEED)
-    finally:
-        eval_env.close()
-    eval_s = time.time() - eval_start
-    paths = figures(model, out)
+    model, times, evaluations = train(args, out)
+    results = evaluations[-1]
+    paths = figures(model, out, evaluations)
 
     rows = read_episode_log(os.path.join(out, "episodes.csv"))
     last = rows[-10:]
@@ -215,12 +231,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "env_kwargs": env_kwargs,
         "algo": "simplified_q",
         "evaluate_command": f"python scripts/evaluate.py --algo simplified_q --model {os.path.join(out, 'model.zip')} "
-        f"--env {env_id} --n {args.eval_episodes}",
+        f"--env {env_id} --n {args.eval_episodes} --seed {EVAL_SEED}",
         "seed": args.seed,
         "success_rate": results["success_rate"],
         "p_stop_rate": results["p_stop_rate"],
         "mean_return": results["mean_return"],
         "eval_episodes": args.eval_episodes,
+        "eval_seed": EVAL_SEED,
+        "offline_success_rate": evaluations[0]["success_rate"] if evaluations[0]["episodes"] == 0 else None,
+        "evaluations": evaluations,
         "offline_gradient_steps": int(model._offline_steps_done),
         "online_episodes": len(rows),
         "online_timesteps": int(model.num_timesteps),
@@ -231,7 +250,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "wall_time_s": time.time() - start,
         "demo_s": demo_s,
         **times,
-        "eval_s": eval_s,
         "machine": {
             "cpus": os.cpu_count(),
             "torch_threads": th.get_num_threads(),

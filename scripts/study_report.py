@@ -10,22 +10,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from collections import defaultdict
 
 import numpy as np
 
 from sb3_simplified_q.common.aggregation import aggregate_scores
-
-
-def wilson(successes: float, n: int, z: float = 1.96) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion."""
-    if n == 0:
-        return float("nan"), float("nan")
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return centre - half, centre + half
+from sb3_simplified_q.common.plotting import wilson_interval
 
 
 def read_records(paths: list[str]) -> list[dict]:
@@ -58,7 +48,7 @@ def main(argv: list[str] | None = None) -> None:
         p_stop = np.array([[runs[s]["p_stop"]] for s in seeds])
         stats = aggregate_scores({"success": success, "p_stop": p_stop}, reps=2000)
         n_eval = 50 * len(seeds)
-        low, high = wilson(float(success.sum()) * 50, n_eval)
+        low, high = wilson_interval(success.mean(), n_eval)
         s, p = stats["success"], stats["p_stop"]
         train = [runs[x]["train_success"] for x in seeds if runs[x].get("train_success") is not None]
         train_text = f" train_success_mean={np.mean(train):.2f}" if train else ""

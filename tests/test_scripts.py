@@ -178,17 +178,22 @@ def test_sweep_on_a_local_ray_cluster(tmp_path, sweep_demos):
 def test_main_job_and_resume(tmp_path):
     main_job = load_script("main_job")
     out = tmp_path / "main"
-    demos = str(tmp_path / "image_2.hdf5")
+    demos = str(tmp_path / "state_2.hdf5")
     argv = ["--out", str(out), "--demos", demos, "--n-demos", "2", "--offline-steps", "4", "--eval-episodes", "1"]
-    argv += ["--no-progress", "--checkpoint-freq", "30", "--threads", "1"]
+    argv += ["--no-progress", "--checkpoint-freq", "30", "--threads", "1", "--eval-every", "1"]
     summary = main_job.main([*argv, "--episodes", "1"])
-    for name in ("model.zip", "model_offline.zip", "config.json", "episodes.csv", "learning_curve.png", "feature_dots.png"):
+    for name in ("model.zip", "model_offline.zip", "config.json", "episodes.csv", "learning_curve.png", "eval_curve.png"):
         assert os.path.isfile(out / name), name
     assert json.loads((out / "summary.json").read_text()) == summary
+    assert summary["env_id"] == "VacuumGraspState-v0" and summary["env_kwargs"] == {"obs_mode": "state"}
+    config = json.loads((out / "config.json").read_text())
+    assert config["env_id"] == summary["env_id"] and config["algo"] == "simplified_q" and config["actor_bc_coef"] > 0
     assert 0.0 <= summary["success_rate"] <= 1.0 and summary["offline_gradient_steps"] == 4
-    assert summary["online_episodes"] >= 1 and summary["online_timesteps"] >= 60 and summary["wall_time_s"] > 0
+    # exactly one attempt, evaluated after the offline phase and at the end
+    assert summary["online_episodes"] == 1 and [e["episodes"] for e in summary["evaluations"]] == [0, 1]
+    assert summary["wall_time_s"] > 0
 
     resumed = main_job.main([*argv, "--episodes", "2", "--resume"])
     assert resumed["offline_gradient_steps"] == 4  # not run again
-    assert resumed["online_timesteps"] >= 120
-    assert resumed["online_episodes"] >= 2 and resumed["gradient_steps"] > summary["gradient_steps"]
+    assert resumed["online_episodes"] == 2 and resumed["gradient_steps"] > summary["gradient_steps"]
+    assert [e["episodes"] for e in resumed["evaluations"]] == [2]  # its own process's evaluation only

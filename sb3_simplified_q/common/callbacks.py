@@ -256,6 +256,11 @@ class HeldOutEvalCallback(BaseCallback):
         self._last_eval = 0
         self._stop = False
 
+    def _init_callback(self) -> None:
+        # a resumed model continues its attempt count
+        self.episodes = max(self.episodes, int(getattr(self.model, "_episode_num", 0)))
+        self._last_eval = max(self._last_eval, self.episodes - len(self.successes))
+
     def evaluate(self) -> dict[str, Any]:
         """Evaluate the policy now and record the result (also called by the user, e.g. after training)."""
         from sb3_simplified_q.common.evaluation import evaluate_policy_success
@@ -264,6 +269,7 @@ class HeldOutEvalCallback(BaseCallback):
         recent = slice(self._last_eval, None)
         record = {
             "episodes": self.episodes,
+            "n_episodes": self.n_eval_episodes,
             "success_rate": result["success_rate"],
             "p_stop_rate": result["p_stop_rate"],
             "mean_return": result["mean_return"],

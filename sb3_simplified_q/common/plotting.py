@@ -52,6 +52,46 @@ def plot_learning_curves(success: Curves, p_stop: Curves, path: str, block: int 
     return _save(fig, path)
 
 
+def plot_evaluations(evaluations: list[dict[str, Any]], path: str) -> str:
+    """
+    Held-out success and P-stop rates against online attempts (attempt 0: after the offline phase), as
+    ``HeldOutEvalCallback.history`` records them, with Wilson 95% intervals of each evaluation.
+
+    :param evaluations: Records with ``episodes``, ``success_rate``, ``p_stop_rate`` and ``n_episodes`` (default 50)
+    :param path: PNG file
+    :return: The path
+    """
+    if not evaluations:
+        raise ValueError("No evaluation to plot")
+    x = np.array([record["episodes"] for record in evaluations])
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    for key, label in (("success_rate", "success"), ("p_stop_rate", "P-stop")):
+        rates = np.array([record[key] for record in evaluations])
+        n = np.array([record.get("n_episodes", 50) for record in evaluations])
+        low, high = wilson_interval(rates, n)
+        ax.plot(x, rates, marker="o", label=label)
+        ax.fill_between(x, low, high, alpha=0.2)
+    ax.set(xlabel="online attempts (0: after the offline phase)", ylabel="held-out rate (95% CI)", ylim=(-0.02, 1.02))
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize="small")
+    return _save(fig, path)
+
+
+def wilson_interval(rates: np.ndarray, n: np.ndarray, z: float = 1.96) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Wilson score interval of binomial proportions.
+
+    :param rates: Observed proportions
+    :param n: Numbers of trials
+    :param z: Normal quantile (1.96: 95%)
+    :return: Lower and upper ends
+    """
+    rates, n = np.asarray(rates, dtype=np.float64), np.asarray(n, dtype=np.float64)
+    centre = (rates + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(rates * (1 - rates) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return centre - half, centre + half
+
+
 def plot_feature_dots(matrices: dict[str, np.ndarray], path: str, clip: float = 1e4) -> str:
     """
     Heat maps of ``min(Phi(s, a)^T Phi(s', a'), clip)`` over the same state-action pairs, one per model
