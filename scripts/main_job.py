@@ -68,7 +68,7 @@ CPU_HYPERPARAMS: dict[str, Any] = {
     "train_freq": (1, "episode"),
     "gradient_steps": 60,  # the paper's 60 updates after every attempt
     "n_steps": 3,
-    "ent_coef": "auto_0.01",  # SAC's initial 1.0 decays too slowly in a short run: its exploration P-stops the arm
+    "ent_coef": 0.01,  # fixed: a learned coefficient climbs (0.01 to 1.5 in 200 attempts) as the actor saturates the vacuum command
     "gamma": 0.99,
     "cql_alpha": 1.0,
     "ntk_coef": 0.2,
