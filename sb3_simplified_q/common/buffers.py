@@ -230,8 +230,7 @@ class _DemoBufferMixin:
         augment_online: bool,
         demo_buffer_size: int | None,
     ) -> None:
-        if optimize_memory_usage:
-            raise ValueError("Demo replay buffers always store observations once: leave optimize_memory_usage=False")
+        # optimize_memory_usage is accepted for SB3 compatibility: these buffers always store each observation once
         if not isinstance(self.action_space, spaces.Box):
             raise ValueError(f"Demo replay buffers need a Box action space, got {self.action_space}")
         if not 0.0 <= demo_ratio <= 1.0:
@@ -246,7 +245,9 @@ class _DemoBufferMixin:
         self.self_imitation = self_imitation
         self.augment_offline = augment_offline
         self.augment_online = augment_online
-        self.demo_buffer_size = demo_buffer_size if demo_buffer_size is not None else buffer_size
+        # An episode of T steps takes T + 1 frames: a store has at least 2 slots per lane (one transition), as the
+        # smallest SB3 buffer holds one
+        self.demo_buffer_size = max(demo_buffer_size if demo_buffer_size is not None else buffer_size, 2)
         self.buffer_size = max(buffer_size // self.n_envs, 2)
         self._obs_spaces = obs_spaces
         self._image_keys = image_keys(obs_spaces)
@@ -268,6 +269,42 @@ class _DemoBufferMixin:
         self.demo = self._new_store(self.demo_buffer_size, 1, preallocate=False)
         self.online = self._new_store(self.buffer_size, self.n_envs, preallocate=False)
         self.n_self_imitated = 0
+
+    def truncate_last_trajectory(self) -> None:
+        """End the running episode of every env at its newest transition (SB3's ``HerReplayBuffer`` API)."""
+        for lane in range(self.n_envs):
+            self.online.truncate(lane)
+
+    def _frames_view(self, frames: np.ndarray, shift: int) -> np.ndarray:
+        return np.roll(frames, -shift, axis=0) if shift else frames
+
+    def _online_observations(self, shift: int) -> dict[str, np.ndarray]:
+        return {key: self._frames_view(frames, shift) for key, frames in self.online.frames.items()}
+
+    @property
+    def actions(self) -> np.ndarray:  # type: ignore[override]
+        """Actions of the online store, ``(slots, n_envs, action_dim)`` in [-1, 1] as SB3 stores them."""
+        return self.online.actions
+
+    @property
+    def rewards(self) -> np.ndarray:  # type: ignore[override]
+        """One-step rewards of the online store, ``(slots, n_envs)``."""
+        return self.online.rewards
+
+    @property
+    def dones(self) -> np.ndarray:  # type: ignore[override]
+        """Episode ends (terminations and truncations) of the online store, ``(slots, n_envs)``, as SB3's ``dones``."""
+        return (self.online.stops & self.online.valid).astype(np.float32)
+
+    @property
+    def timeouts(self) -> np.ndarray:  # type: ignore[override]
+        """Truncations (episode ends that bootstrap) of the online store, ``(slots, n_envs)``, as SB3's ``timeouts``."""
+        return (self.online.stops & self.online.valid & ~self.online.terminals).astype(np.float32)
+
+    @property
+    def valid(self) -> np.ndarray:
+        """Whether a slot of the online store holds a transition, ``(slots, n_envs)`` (else it holds at most a frame)."""
+        return self.online.valid
 
     def demo_size(self) -> int:
         """:return: Number of transitions in the demo store"""
@@ -394,12 +431,20 @@ class _DemoBufferMixin:
             for key in obs:
                 store.gather(key, slots, lanes, out=obs[key][part])
                 store.gather(key, next_slots, lanes, out=next_obs[key][part])
-        obs, next_obs = BaseBuffer._normalize_obs(obs, env), BaseBuffer._normalize_obs(next_obs, env)
+        obs, next_obs = self._normalize_dict(obs, env), self._normalize_dict(next_obs, env)
         if self.augment_offline if offline else self.augment_online:
             for key, channels_first in self._image_keys.items():
                 obs[key] = random_shift(obs[key], channels_first=channels_first)
                 next_obs[key] = random_shift(next_obs[key], channels_first=channels_first)
         return obs, actions, next_obs, dones, returns, discounts
+
+    def _normalize_dict(self, obs: dict[str, np.ndarray], env: VecNormalize | None) -> dict[str, np.ndarray]:
+        """Normalize observations with a ``VecNormalize`` env, which takes an array for a Box observation space."""
+        if env is None:
+            return obs
+        if set(obs) == {BOX_KEY} and not isinstance(self.observation_space, spaces.Dict):
+            return {BOX_KEY: np.asarray(BaseBuffer._normalize_obs(obs[BOX_KEY], env))}
+        return dict(BaseBuffer._normalize_obs(obs, env))  # type: ignore[arg-type]
 
     def _tensor(self, array: np.ndarray) -> th.Tensor:
         return th.as_tensor(array, device=self.device)
@@ -421,7 +466,7 @@ class DemoReplayBuffer(_DemoBufferMixin, ReplayBuffer):
     :param action_space: Action space (``Box``)
     :param device: PyTorch device of the sampled tensors
     :param n_envs: Number of parallel environments
-    :param optimize_memory_usage: Must be False (observations are always stored once)
+    :param optimize_memory_usage: Accepted for SB3 compatibility and ignored: observations are always stored once
     :param handle_timeout_termination: Treat ``info["TimeLimit.truncated"]`` as a truncation (bootstrap), not a
         termination, as SB3 does
     :param n_steps: Number of steps of the returns
@@ -469,6 +514,20 @@ class DemoReplayBuffer(_DemoBufferMixin, ReplayBuffer):
             augment_online,
             demo_buffer_size,
         )
+
+    @property
+    def observations(self) -> np.ndarray:  # type: ignore[override]
+        """
+        Observations of the online store, ``(slots, n_envs, *obs_shape)`` as SB3's ``ReplayBuffer.observations``
+        (a read-only view for tools; slot ``i`` holds the observation of transition ``i``, or the final observation
+        of an episode where ``valid`` is False). The demo store is ``self.demo``.
+        """
+        return self._online_observations(0)[BOX_KEY]
+
+    @property
+    def next_observations(self) -> np.ndarray:  # type: ignore[override]
+        """Next observations of the online store's transitions, ``(slots, n_envs, *obs_shape)`` (where ``valid``)."""
+        return self._online_observations(1)[BOX_KEY]
 
     def sample(self, batch_size: int, env: VecNormalize | None = None, offline: bool = False) -> ReplayBufferSamples:  # type: ignore[override]
         """
@@ -527,6 +586,16 @@ class DictDemoReplayBuffer(_DemoBufferMixin, DictReplayBuffer):
             augment_online,
             demo_buffer_size,
         )
+
+    @property
+    def observations(self) -> dict[str, np.ndarray]:  # type: ignore[override]
+        """Observations of the online store, key -> ``(slots, n_envs, *shape)`` (see ``DemoReplayBuffer.observations``)."""
+        return self._online_observations(0)
+
+    @property
+    def next_observations(self) -> dict[str, np.ndarray]:  # type: ignore[override]
+        """Next observations of the online store's transitions, key -> ``(slots, n_envs, *shape)`` (where ``valid``)."""
+        return self._online_observations(1)
 
     def sample(self, batch_size: int, env: VecNormalize | None = None, offline: bool = False) -> DictReplayBufferSamples:  # type: ignore[override]
         """

@@ -9,8 +9,12 @@ not import MuJoCo models or robosuite.
 
 from gymnasium.envs.registration import register, registry
 
-from sb3_simplified_q.envs.demo_cache import ensure_demos
-from sb3_simplified_q.envs.demonstrators import collect_demos, make_demonstrator
+from sb3_simplified_q.envs.headless import configure_headless_rendering
+
+configure_headless_rendering()  # before anything imports MuJoCo: a headless backend when there is no display
+
+from sb3_simplified_q.envs.demo_cache import ensure_demos  # noqa: E402
+from sb3_simplified_q.envs.demonstrators import collect_demos, make_demonstrator  # noqa: E402
 
 if "VacuumGrasp-v0" not in registry:
     register(

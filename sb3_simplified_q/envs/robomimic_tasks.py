@@ -18,6 +18,9 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from sb3_simplified_q.envs.actions import validate_action
+from sb3_simplified_q.envs.headless import configure_headless_rendering
+
 #: our task name -> robosuite env name (robomimic's ``env_name``)
 ROBOSUITE_ENV_NAMES: dict[str, str] = {"Lift": "Lift", "Can": "PickPlaceCan", "Square": "NutAssemblySquare"}
 #: robomimic's evaluation horizons: 400 steps for proficient-human data, 500 for multi-human data
@@ -125,6 +128,7 @@ class RobomimicEnv(gym.Env):
 
         self.env_name = ROBOSUITE_ENV_NAMES[task]
         self.robosuite_kwargs = robosuite_env_kwargs(render=render_mode == "rgb_array")
+        configure_headless_rendering()  # before robosuite imports MuJoCo
         with quiet_robosuite():
             import robosuite
 
@@ -199,7 +203,8 @@ class RobomimicEnv(gym.Env):
         return self._format(raw), {"is_success": False}
 
     def step(self, action: np.ndarray) -> tuple[Any, float, bool, bool, dict[str, Any]]:
-        action = np.clip(np.asarray(action, dtype=np.float64), self.action_space.low, self.action_space.high)
+        action = validate_action(action, self.action_space, f"Robomimic{self.task}-v0")
+        action = np.clip(action, self.action_space.low, self.action_space.high)
         raw, _, _, _ = self.robosuite_env.step(action)
         self._steps += 1
         success = self.is_success()

@@ -22,10 +22,16 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
-import gymnasium as gym
-import mujoco
-import numpy as np
-from gymnasium import spaces
+from sb3_simplified_q.envs.headless import configure_headless_rendering, gl_context_error
+
+configure_headless_rendering()  # before MuJoCo is imported
+
+import gymnasium as gym  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from gymnasium import spaces  # noqa: E402
+
+from sb3_simplified_q.envs.actions import validate_action  # noqa: E402
 
 ASSET_PATH = os.path.join(os.path.dirname(__file__), "assets", "vacuum_grasp.xml")
 
@@ -418,7 +424,7 @@ class VacuumGraspEnv(gym.Env):
         return bool(np.all(np.abs(pos[:2] - BIN_CENTER) < BIN_INNER_HALF) and pos[2] < BIN_WALL_TOP)
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict]:
-        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        action = np.clip(validate_action(action, self.action_space, "VacuumGrasp-v0"), -1.0, 1.0)
         twist = np.concatenate([action[:3] * MAX_LINEAR_SPEED, action[3:6] * MAX_ANGULAR_SPEED])
         self._vacuum_on = bool(action[6] > 0.0)
         d = self.data
@@ -534,7 +540,10 @@ class VacuumGraspEnv(gym.Env):
 
 
 def _make_renderer(model: mujoco.MjModel, height: int, width: int) -> mujoco.Renderer:
-    renderer = mujoco.Renderer(model, height, width)
+    try:
+        renderer = mujoco.Renderer(model, height, width)
+    except Exception as error:  # mujoco.FatalError (gladLoadGL error), or the GL library's own error
+        raise gl_context_error(error) from error
     for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION, mujoco.mjtRndFlag.mjRND_SKYBOX):
         renderer.scene.flags[flag] = False
     return renderer

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any, ClassVar, TypeVar
@@ -10,6 +11,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
@@ -52,8 +54,10 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
     - actor loss = ``mean(ent_coef * log pi(a~|s) - min_i Q_i(s, a~))``
 
     Paper: https://openreview.net/forum?id=... (ICLR 2025). Defaults follow its appendix: batch 512 (256
-    demo + 256 online), 60 gradient steps after every episode, 3-step returns, ``cql_alpha=1``,
-    ``ntk_coef=0.2``, uniform CQL proposal with the distance-weighted penalty.
+    demo + 256 online), one gradient step per env step collected, run after every episode (60 after a
+    60-step attempt), 3-step returns, uniform CQL proposal with the distance-weighted penalty; with
+    demonstrations ``"auto"`` gives its ``cql_alpha=1`` and ``ntk_coef=0.2``, without them online-RL
+    settings (``cql_alpha=0``, ``ntk_coef=0.01``).
 
     :param policy: The policy model to use (MlpPolicy, CnnPolicy, MultiInputPolicy)
     :param env: The environment to learn from (if registered in Gym, can be str)
@@ -66,19 +70,23 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
     :param tau: the soft update coefficient of the target critic (only with ``use_target_network``)
     :param gamma: the discount factor
     :param train_freq: Update the model every ``train_freq`` steps, or a tuple like ``(1, "episode")``
-    :param gradient_steps: How many gradient steps to do after each rollout (``-1``: as many as env steps)
+    :param gradient_steps: How many gradient steps to do after each rollout; ``-1`` (default): as many as env steps
+        collected, so one update per env step whatever ``train_freq`` is (the paper's 60 after a 60-step attempt)
     :param action_noise: the action noise type (None by default)
     :param replay_buffer_class: Replay buffer class (default: ``DemoReplayBuffer`` / ``DictDemoReplayBuffer``)
     :param replay_buffer_kwargs: Keyword arguments to pass to the replay buffer on creation
         (``n_steps`` and ``gamma`` are filled in for the package's buffers)
-    :param optimize_memory_usage: Enable a memory efficient variant of SB3's replay buffer
+    :param optimize_memory_usage: Accepted for SB3 compatibility: the package's buffers always store each observation
+        once (with SB3's buffers it selects their memory-efficient variant)
     :param n_steps: Number of steps of the N-step return
     :param ent_coef: Entropy regularization coefficient, ``"auto"`` (or ``"auto_0.1"``) to learn it as in SAC
     :param target_entropy: target entropy when learning ``ent_coef``
-    :param cql_alpha: Coefficient of the CQL penalty (0 disables it)
+    :param cql_alpha: Coefficient of the CQL penalty (0 disables it); ``"auto"`` (default): the paper's 1.0 when the
+        model has demonstrations (``demos`` or a non-empty demo store when ``learn()`` starts), else 0 (online RL)
     :param cql_mode: ``"weighted"`` (the paper's distance-weighted penalty) or ``"logsumexp"`` (CQL(H))
     :param cql_n_actions: Number of uniform actions per state for the CQL penalty
-    :param ntk_coef: Coefficient beta of the NTK regulariser (0 disables it)
+    :param ntk_coef: Coefficient beta of the NTK regulariser (0 disables it); ``"auto"`` (default): the paper's 0.2
+        with demonstrations, else 0.01
     :param ntk_mode: ``"gram"`` (the released code: squared Gram matrix of ``[Phi(s_n, a_n); Phi(s, a_u)]``
         without its diagonal; the default, as it is what the paper's results were obtained with) or
         ``"cross"`` (the paper's equation: squared dot products of independently paired states)
@@ -126,7 +134,7 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
         tau: float = 0.005,
         gamma: float = 0.99,
         train_freq: int | tuple[int, str] = (1, "episode"),
-        gradient_steps: int = 60,
+        gradient_steps: int = -1,
         action_noise: ActionNoise | None = None,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
@@ -134,10 +142,10 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
         n_steps: int = 3,
         ent_coef: str | float = "auto",
         target_entropy: str | float = "auto",
-        cql_alpha: float = 1.0,
+        cql_alpha: float | str = "auto",
         cql_mode: str = "weighted",
         cql_n_actions: int = 1,
-        ntk_coef: float = 0.2,
+        ntk_coef: float | str = "auto",
         ntk_mode: str = "gram",
         dr3_coef: float = 0.0,
         use_target_network: bool = False,
@@ -159,7 +167,8 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
-        _check_coefficients(cql_alpha=cql_alpha, ntk_coef=ntk_coef, dr3_coef=dr3_coef, tau=tau)
+        _check_auto(cql_alpha=cql_alpha, ntk_coef=ntk_coef)
+        _check_coefficients(dr3_coef=dr3_coef, tau=tau)
         if n_steps < 1:
             raise ValueError(f"n_steps must be at least 1, got {n_steps}")
         if cql_mode not in CQL_MODES:
@@ -202,10 +211,14 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
         self.log_ent_coef: th.Tensor | None = None
         self.ent_coef = ent_coef
         self.ent_coef_optimizer: th.optim.Adam | None = None
-        self.cql_alpha = cql_alpha
+        #: The arguments as given (``"auto"`` or a number); ``cql_alpha`` and ``ntk_coef`` hold the values in use
+        # (None while ``load`` builds the model: the saved settings are restored next; saves from before the settings
+        # existed keep their saved numbers)
+        self.cql_alpha_setting: float | str | None = cql_alpha if _init_setup_model else None
+        self.ntk_coef_setting: float | str | None = ntk_coef if _init_setup_model else None
+        self.cql_alpha, self.ntk_coef = _resolve_auto(cql_alpha, ntk_coef, has_demos=demos is not None)
         self.cql_mode = cql_mode
         self.cql_n_actions = cql_n_actions
-        self.ntk_coef = ntk_coef
         self.ntk_mode = ntk_mode
         self.dr3_coef = dr3_coef
         self.use_target_network = use_target_network
@@ -274,6 +287,55 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
         if hasattr(self.replay_buffer, "attach_encoder"):  # LatentCacheReplayBuffer: latents of the frozen encoder
             self.replay_buffer.attach_encoder(self.policy.latent_encoder())
         self._add_demos()
+        self._resolve_auto_coefficients()
+
+    def has_demos(self) -> bool:
+        """:return: Whether the model learns from demonstrations (its demo store holds some, or ``demos`` are set)"""
+        demo_size = getattr(self.replay_buffer, "demo_size", None)
+        if demo_size is not None and demo_size() > 0:
+            return True
+        return self.demo_paths is not None or self._demo_dataset is not None
+
+    def _resolve_auto_coefficients(self) -> None:
+        """Set ``cql_alpha`` and ``ntk_coef`` given as ``"auto"`` from whether there are demonstrations now."""
+        cql_setting, ntk_setting = getattr(self, "cql_alpha_setting", None), getattr(self, "ntk_coef_setting", None)
+        cql_alpha, ntk_coef = _resolve_auto(
+            self.cql_alpha if cql_setting is None else cql_setting,
+            self.ntk_coef if ntk_setting is None else ntk_setting,
+            has_demos=self.has_demos(),
+        )
+        if self.verbose >= 1 and (cql_alpha, ntk_coef) != (self.cql_alpha, self.ntk_coef):
+            print(f"{type(self).__name__}: cql_alpha={cql_alpha}, ntk_coef={ntk_coef}")
+        self.cql_alpha, self.ntk_coef = cql_alpha, ntk_coef
+
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ) -> tuple[int, BaseCallback]:
+        # SB3's optimize_memory_usage=True marks the last stored step as done when a new run resets the env; the
+        # package's buffers store observations once anyway and take the same care of the running episodes
+        optimize_memory_usage, self.optimize_memory_usage = self.optimize_memory_usage, False
+        try:
+            if (
+                optimize_memory_usage
+                and reset_num_timesteps
+                and hasattr(self.replay_buffer, "truncate_last_trajectory")
+                and self.replay_buffer.online_size() > 0
+            ):
+                warnings.warn(
+                    "The last trajectory in the replay buffer will be truncated, "
+                    "see https://github.com/DLR-RM/stable-baselines3/issues/46."
+                    "You should use `reset_num_timesteps=False` or `optimize_memory_usage=False`"
+                    "to avoid that issue."
+                )
+                self.replay_buffer.truncate_last_trajectory()
+            return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        finally:
+            self.optimize_memory_usage = optimize_memory_usage
 
     def _setup_lr_schedule(self) -> None:
         super()._setup_lr_schedule()
@@ -444,6 +506,7 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
         Run the offline phase (once, if ``offline_gradient_steps`` is set and it has not run yet), then
         learn online for ``total_timesteps`` env steps. Parameters as SB3's ``learn``.
         """
+        self._resolve_auto_coefficients()  # demos may have been added to the buffer since the model was made
         remaining_offline = self.offline_gradient_steps - self._offline_steps_done
         custom_logger = self._custom_logger
         if remaining_offline > 0:
@@ -493,6 +556,29 @@ def _requires_grad(parameters: list[th.nn.Parameter], flag: bool) -> Iterator[No
     finally:
         for param in changed:
             param.requires_grad_(not flag)
+
+
+#: ``cql_alpha`` and ``ntk_coef`` that ``"auto"`` gives with demonstrations: the paper's offline-to-online settings
+AUTO_WITH_DEMOS: dict[str, float] = {"cql_alpha": 1.0, "ntk_coef": 0.2}
+#: ... and without: online RL from scratch, where the CQL penalty only holds the critic down and a small beta suffices
+AUTO_WITHOUT_DEMOS: dict[str, float] = {"cql_alpha": 0.0, "ntk_coef": 0.01}
+
+
+def _resolve_auto(cql_alpha: float | str, ntk_coef: float | str, has_demos: bool) -> tuple[float, float]:
+    """The values of ``cql_alpha`` and ``ntk_coef`` in use: numbers as given, ``"auto"`` from ``has_demos``."""
+    auto = AUTO_WITH_DEMOS if has_demos else AUTO_WITHOUT_DEMOS
+    return (
+        auto["cql_alpha"] if cql_alpha == "auto" else float(cql_alpha),
+        auto["ntk_coef"] if ntk_coef == "auto" else float(ntk_coef),
+    )
+
+
+def _check_auto(**coefficients: float | str) -> None:
+    """Raise a ``ValueError`` naming every coefficient that is neither ``"auto"`` nor a non-negative number."""
+    for name, value in coefficients.items():
+        if isinstance(value, str) and value != "auto":
+            raise ValueError(f"{name} must be a non-negative number or 'auto', got {value!r}")
+    _check_coefficients(**{name: float(value) for name, value in coefficients.items() if value != "auto"})
 
 
 def _check_coefficients(**coefficients: float) -> None:
