@@ -222,3 +222,87 @@ def test_progress_bar_follows_both_phases(demos, capsys):
     assert bc._offline_steps_done == 5
     err = capsys.readouterr().err
     assert "offline" in err and "online" in err
+
+
+KILL_AND_RESUME_SCRIPT = '''
+import json, os, signal, sys
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3.common.callbacks import BaseCallback
+from sb3_simplified_q import SimplifiedQ
+from sb3_simplified_q.common.callbacks import AtomicCheckpointCallback, EpisodeLogCallback, latest_checkpoint, resume_from
+
+
+class Env(gym.Env):
+    observation_space = spaces.Box(-1.0, 1.0, (3,), dtype=np.float32)
+    action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return self.np_random.uniform(-1, 1, 3).astype(np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        return self.np_random.uniform(-1, 1, 3).astype(np.float32), 0.0, False, self.t >= 5, {}
+
+
+class KillAfterCheckpoint(BaseCallback):
+    """SIGKILL the process once two episodes have finished after the first checkpoint."""
+
+    def _on_step(self):
+        if self.locals["dones"].any() and os.path.exists(os.path.join(out, "checkpoints", "latest")):
+            with open(os.path.join(latest_checkpoint(os.path.join(out, "checkpoints")), "state.json")) as file:
+                at_checkpoint = json.load(file)["episode_num"]
+            if self.model._episode_num + 1 - at_checkpoint >= 2:  # this step ends the second one (logged already)
+                os.kill(os.getpid(), signal.SIGKILL)
+        return True
+
+
+mode, out, total = sys.argv[1], sys.argv[2], 60
+log = EpisodeLogCallback(os.path.join(out, "episodes.csv"))
+checkpoints = AtomicCheckpointCallback(20, os.path.join(out, "checkpoints"), keep=None)
+if mode == "resume":
+    model = resume_from(os.path.join(out, "checkpoints"), env=Env())
+    model.learn(total - model.num_timesteps, callback=[log, checkpoints], reset_num_timesteps=False)
+else:
+    model = SimplifiedQ("MlpPolicy", Env(), batch_size=8, gradient_steps=1, policy_kwargs=dict(net_arch=[8]), seed=0)
+    callbacks = [log, checkpoints] + ([KillAfterCheckpoint()] if mode == "kill" else [])
+    model.learn(total, callback=callbacks)
+'''
+
+
+def test_kill_and_resume_logs_each_episode_once(tmp_path):
+    """A run killed (SIGKILL) two episodes after its checkpoint, then resumed, logs what an uninterrupted run logs."""
+    import signal
+    import subprocess
+    import sys
+
+    script = tmp_path / "run.py"
+    script.write_text(KILL_AND_RESUME_SCRIPT)
+
+    def run(mode, out):
+        return subprocess.run([sys.executable, str(script), mode, str(out)], capture_output=True, text=True, timeout=300)
+
+    reference = run("full", tmp_path / "full")
+    assert reference.returncode == 0, reference.stderr
+    killed = run("kill", tmp_path / "killed")
+    assert killed.returncode == -signal.SIGKILL, killed.stderr
+    before = read_episode_log(str(tmp_path / "killed" / "episodes.csv"))
+    checkpoint = latest_checkpoint(str(tmp_path / "killed" / "checkpoints"))
+    with open(os.path.join(checkpoint, "state.json")) as file:
+        episodes_at_checkpoint = json.load(file)["episode_num"]
+    assert len(before) == episodes_at_checkpoint + 2  # the two episodes logged after the checkpoint
+    resumed = run("resume", tmp_path / "killed")
+    assert resumed.returncode == 0, resumed.stderr
+
+    expected = read_episode_log(str(tmp_path / "full" / "episodes.csv"))
+    rows = read_episode_log(str(tmp_path / "killed" / "episodes.csv"))
+    columns = ("episode", "timesteps", "length")
+    assert [tuple(row[c] for c in columns) for row in rows] == [tuple(row[c] for c in columns) for row in expected]
+    assert [row["episode"] for row in rows] == list(range(12))
+    # the rows kept from before the kill are unchanged, and time goes on from them
+    assert rows[:episodes_at_checkpoint] == before[:episodes_at_checkpoint]
+    times = [row["time"] for row in rows]
+    assert times == sorted(times) and times[episodes_at_checkpoint] >= times[episodes_at_checkpoint - 1]

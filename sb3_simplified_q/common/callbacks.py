@@ -72,7 +72,12 @@ class EpisodeLogCallback(BaseCallback):
     Logs every finished online episode: its success (``info["is_success"]`` at its last step), whether it ended
     in a protective stop (``info["p_stop"]``), return and length. Records ``rollout/success_rate`` and
     ``rollout/p_stop_rate`` over the last ``window`` episodes and appends one row per episode to a CSV file
-    (columns ``EPISODE_LOG_FIELDS``) that ``scripts/plot.py`` reads. A resumed run appends to the same file.
+    (columns ``EPISODE_LOG_FIELDS``) that ``scripts/plot.py`` reads.
+
+    A resumed run appends to the same file: rows of episodes the model has not counted (those logged after the
+    checkpoint it was loaded from, ``episode >= model._episode_num``) are cut first, so that each episode appears
+    once. ``time`` is the wall time in seconds since the callback's first phase started (offline phase included);
+    a resumed run continues it from the last row kept.
 
     :param log_path: CSV file of the episode log (``None``: logger only)
     :param window: Number of episodes of the rates (default: the model's ``stats_window_size``, so that
@@ -88,16 +93,23 @@ class EpisodeLogCallback(BaseCallback):
         self._writer: Any = None
         self._successes: deque = deque()
         self._p_stops: deque = deque()
+        self._start: float | None = None
 
     def _init_callback(self) -> None:
         window = self.window or getattr(self.model, "_stats_window_size", 100)
         n_envs = self.training_env.num_envs
+        time_offset = 0.0
         self._returns, self._lengths = np.zeros(n_envs), np.zeros(n_envs, dtype=np.int64)
         self._successes, self._p_stops = deque(self._successes, maxlen=window), deque(self._p_stops, maxlen=window)
         if self.log_path is not None and self._file is None:
             os.makedirs(os.path.dirname(os.path.abspath(self.log_path)), exist_ok=True)
             is_new = not os.path.exists(self.log_path) or os.path.getsize(self.log_path) == 0
             existing = [] if is_new else read_episode_log(self.log_path)
+            counted = int(getattr(self.model, "_episode_num", 0))
+            if any(row["episode"] >= counted for row in existing):  # logged after the checkpoint the model resumes
+                existing = [row for row in existing if row["episode"] < counted]
+                _write_episode_log(self.log_path, existing)
+            time_offset = existing[-1]["time"] if existing else 0.0
             if not self._successes:  # a resumed run: the rates continue from the logged episodes
                 self._successes.extend(row["success"] for row in existing[-window:])
                 self._p_stops.extend(row["p_stop"] for row in existing[-window:])
@@ -105,7 +117,8 @@ class EpisodeLogCallback(BaseCallback):
             self._writer = csv.DictWriter(self._file, fieldnames=EPISODE_LOG_FIELDS)
             if is_new:
                 self._writer.writeheader()
-        self._start = time.time()
+        if self._start is None:  # the first phase: time counts from here, or continues the log of a resumed run
+            self._start = time.time() - time_offset
 
     def _on_step(self) -> bool:
         if _in_offline_phase(self):
@@ -124,7 +137,7 @@ class EpisodeLogCallback(BaseCallback):
                 "p_stop": bool(info.get("p_stop", False)),
                 "return": float(monitor["r"]) if monitor else float(self._returns[env_idx]),
                 "length": int(monitor["l"]) if monitor else int(self._lengths[env_idx]),
-                "time": round(time.time() - self._start, 3),
+                "time": round(time.time() - (self._start or 0.0), 3),
             }
             n_finished += 1
             self._returns[env_idx], self._lengths[env_idx] = 0.0, 0
@@ -143,6 +156,18 @@ class EpisodeLogCallback(BaseCallback):
         if self._file is not None:
             self._file.close()
             self._file = self._writer = None
+
+
+def _write_episode_log(path: str, rows: list[dict[str, Any]]) -> None:
+    """Rewrite an episode log atomically with ``rows``."""
+    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), prefix=f".{os.path.basename(path)}.")
+    with os.fdopen(fd, "w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=EPISODE_LOG_FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+        file.flush()
+        os.fsync(file.fileno())
+    os.replace(tmp, path)
 
 
 def read_episode_log(path: str) -> list[dict[str, Any]]:
