@@ -1,5 +1,6 @@
 import pickle
 
+import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium import spaces
@@ -408,3 +409,50 @@ def test_inside_sac():
     assert model.replay_buffer.online_size() == 200
     assert model.replay_buffer.demo_size() == 4
     assert model._n_updates == 200 - 5
+
+
+@pytest.mark.parametrize("dict_obs", [False, True])
+def test_smallest_buffer_holds_one_transition(dict_obs):
+    """buffer_size=1 works as in SB3: the online store keeps the newest transition."""
+    buffer = make_buffer(dict_obs, 1)
+    for step in range(3):
+        buffer.add(make_obs([step], dict_obs), make_obs([step + 1], dict_obs), np.zeros((1, 2)), np.ones(1), [False], [{}])
+        assert buffer.online_size() == 1
+        assert obs_ids(buffer.sample(4).observations).tolist() == [step] * 4
+
+
+@pytest.mark.parametrize("dict_obs", [False, True])
+def test_sb3_arrays_of_the_online_store(dict_obs):
+    """``observations``, ``next_observations``, ``actions``, ``rewards``, ``dones`` and ``timeouts`` as SB3 lays them out."""
+    buffer = make_buffer(dict_obs, 20, n_envs=2)
+    for step in range(4):
+        ids = np.array([10 * step, 10 * step + 1])
+        dones = np.array([step == 1, False])
+        infos = [{"TimeLimit.truncated": step == 1}, {}]
+        buffer.add(make_obs(ids, dict_obs), make_obs(ids + 10, dict_obs), np.full((2, 2), step / 4), ids, dones, infos)
+    observations, next_observations = buffer.observations, buffer.next_observations
+    vec = observations["vec"] if dict_obs else observations
+    next_vec = next_observations["vec"] if dict_obs else next_observations
+    # env 0 ended (truncated) at step 1: its slot 2 holds the final frame, its next episode starts at slot 3
+    assert vec[:4, 0, 0].tolist() == [0, 10, 20, 20]
+    assert buffer.valid[:4, 0].tolist() == [True, True, False, True]
+    assert vec[:4, 1, 0].tolist() == [1, 11, 21, 31] and next_vec[:4, 1, 0].tolist() == [11, 21, 31, 41]
+    assert buffer.actions.shape[1:] == (2, 2) and buffer.actions[3, 1].tolist() == [0.75, 0.75]
+    assert buffer.rewards[:4, 1].tolist() == [1, 11, 21, 31]
+    assert buffer.dones[:4, 0].tolist() == [0, 1, 0, 0] and buffer.timeouts[:4, 0].tolist() == [0, 1, 0, 0]
+    assert buffer.dones[:, 1].sum() == 0
+
+
+def test_vec_normalize_with_box_observations():
+    """A VecNormalize env normalizes sampled Box observations and rewards (SB3 passes it to ``sample``)."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    env = VecNormalize(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    env.obs_rms.mean, env.obs_rms.var = np.array([1.0, 2.0, 3.0]), np.array([4.0, 4.0, 4.0])
+    buffer = DemoReplayBuffer(10, env.observation_space, env.action_space, device="cpu", n_steps=1)
+    obs = np.array([[3.0, 2.0, 1.0]], np.float32)
+    buffer.add(obs, obs, np.zeros((1, 1)), np.ones(1), [False], [{}])
+    batch = buffer.sample(2, env=env)
+    expected = (obs - env.obs_rms.mean) / np.sqrt(env.obs_rms.var + env.epsilon)
+    assert np.allclose(batch.observations.numpy(), expected, atol=1e-5)
+    assert np.allclose(batch.rewards.numpy(), env.normalize_reward(np.ones(1)), atol=1e-5)

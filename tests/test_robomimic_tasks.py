@@ -291,3 +291,24 @@ def test_evaluate_script(tmp_path):
     argv = ["--algo", "simplified_q", "--model", str(tmp_path / "model.zip"), "--env", "RobomimicLift-v0", "--n", "2"]
     results = module.main([*argv, "--env-kwargs", "horizon=4"])
     assert results["success_rate"] == 0.0 and results["lengths"] == [4, 4]
+
+
+@pytest.mark.parametrize(
+    "action, message",
+    [
+        (np.full(7, np.nan), "non-finite"),
+        (np.array([0, 0, np.inf, 0, 0, 0, 0]), r"non-finite entries \(NaN or inf\) at indices \[2\]"),
+        (np.zeros(6), r"RobomimicLift-v0.step: the action has shape \(6,\), the action space expects \(7,\)"),
+        (None, "not an array of numbers|shape"),
+    ],
+)
+def test_bad_actions_are_refused_and_change_nothing(action, message):
+    env = make("Lift")
+    env.reset(seed=0)
+    sim = env.unwrapped.sim
+    before = (sim.data.qpos.copy(), sim.data.qvel.copy(), sim.data.time, env.unwrapped._steps)
+    with pytest.raises(ValueError, match=message):
+        env.step(action)
+    after = (sim.data.qpos, sim.data.qvel, sim.data.time, env.unwrapped._steps)
+    assert all(np.array_equal(a, b) for a, b in zip(before, after))
+    env.close()

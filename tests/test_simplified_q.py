@@ -237,7 +237,7 @@ def test_bad_input():
 
 
 def test_action_space_is_box():
-    model = SimplifiedQ("MlpPolicy", "Pendulum-v1")
+    model = SimplifiedQ("MlpPolicy", "Pendulum-v1", n_steps=3)
     assert isinstance(model.action_space, spaces.Box)
     assert model.n_steps == 3 and model.replay_buffer.n_steps == 3
 
@@ -269,3 +269,56 @@ def test_learns_pendulum():
     mean_return, _ = evaluate_policy(model, model.get_env(), n_eval_episodes=10)
     assert model.critic_target is None and model.ntk_coef > 0
     assert mean_return > -400
+
+
+def _pendulum_demos(n_episodes: int = 2):
+    from sb3_simplified_q.common.datasets import record_episodes
+
+    env = make_vec_env("Pendulum-v1", n_envs=1).envs[0]
+    dataset, _ = record_episodes(env, lambda obs: np.zeros(1, dtype=np.float32), n_episodes, only_success=False)
+    return dataset
+
+
+def test_auto_settings_follow_the_demonstrations(tmp_path):
+    """``"auto"``: the paper's CQL 1.0, beta 0.2 and 3-step returns with demos, SAC-like settings without."""
+    online = SimplifiedQ("MlpPolicy", "Pendulum-v1")
+    assert (online.cql_alpha, online.ntk_coef, online.n_steps, online.replay_buffer.n_steps) == (0.0, 0.01, 1, 1)
+    assert online.gradient_steps == -1 and online.train_freq.frequency == 1  # one update per env step, after episodes
+    demos = _pendulum_demos()
+    o2o = SimplifiedQ("MlpPolicy", "Pendulum-v1", demos=demos)
+    assert (o2o.cql_alpha, o2o.ntk_coef, o2o.n_steps, o2o.replay_buffer.n_steps) == (1.0, 0.2, 3, 3)
+    # numbers given by the user win either way
+    explicit = SimplifiedQ("MlpPolicy", "Pendulum-v1", demos=demos, cql_alpha=0.5, ntk_coef=0.0, n_steps=2)
+    assert (explicit.cql_alpha, explicit.ntk_coef, explicit.n_steps, explicit.replay_buffer.n_steps) == (0.5, 0.0, 2, 2)
+    # demos added to the buffer after construction: learn() switches to the paper's settings
+    late = SimplifiedQ("MlpPolicy", "Pendulum-v1", batch_size=16, policy_kwargs=dict(net_arch=[8]))
+    late.replay_buffer.add_demos(demos)
+    late.learn(5)
+    assert (late.cql_alpha, late.ntk_coef, late.n_steps, late.replay_buffer.n_steps) == (1.0, 0.2, 3, 3)
+    # the settings, not only the values, survive save and load
+    late.save(tmp_path / "late.zip")
+    loaded = SimplifiedQ.load(tmp_path / "late.zip")
+    assert (loaded.cql_alpha_setting, loaded.cql_alpha, loaded.n_steps) == ("auto", 1.0, 3)
+    # the presets follow the same rule
+    cql = CQL("MlpPolicy", "Pendulum-v1")
+    assert (cql.cql_alpha, cql.ntk_coef, cql.n_steps) == (0.0, 0.0, 1)
+
+
+@pytest.mark.parametrize("kwargs", [dict(cql_alpha="on"), dict(ntk_coef="autox"), dict(n_steps="three")])
+def test_auto_settings_bad_values(kwargs):
+    name = next(iter(kwargs))
+    with pytest.raises(ValueError, match=name):
+        SimplifiedQ("MlpPolicy", "Pendulum-v1", **kwargs)
+
+
+def test_optimize_memory_usage_is_accepted():
+    """SB3 users pass optimize_memory_usage=True: the package's buffers store observations once anyway."""
+    model = SimplifiedQ(
+        "MlpPolicy", "Pendulum-v1", optimize_memory_usage=True, train_freq=1, batch_size=8, policy_kwargs=dict(net_arch=[8])
+    )
+    model.learn(10)
+    assert model.replay_buffer.online_size() == 10 and model.replay_buffer.dones.sum() == 0
+    with pytest.warns(UserWarning, match="last trajectory in the replay buffer will be truncated"):
+        model.learn(10)  # a new run (reset_num_timesteps) resets the env: the running episode is ended
+    # as SB3 marks the last stored step done; the new episode starts after the final frame of the first
+    assert model.replay_buffer.dones[9, 0] == 1 and model.replay_buffer.online_size() == 20

@@ -220,3 +220,83 @@ def test_bad_kwargs(kwargs, message):
 def test_demonstrator_bad_quality(state_env):
     with pytest.raises(ValueError, match="quality"):
         VacuumGraspDemonstrator(state_env, quality="expert")
+
+
+BAD_ACTIONS = [
+    (np.full(7, np.nan), "non-finite"),
+    (np.full(7, np.inf), "non-finite"),
+    (np.array([0, 0, 0, 0, 0, 0, -np.inf]), r"non-finite entries \(NaN or inf\) at indices \[6\]"),
+    (np.zeros(6), r"shape \(6,\), the action space expects \(7,\)"),
+    (np.zeros((1, 7)), r"shape \(1, 7\)"),
+    (np.zeros(8), "shape"),
+    (["a"] * 7, "not an array of numbers"),
+]
+
+
+@pytest.mark.parametrize("action, message", BAD_ACTIONS)
+def test_bad_actions_are_refused_and_change_nothing(state_env, action, message):
+    state_env.reset(seed=0)
+    sim = state_env.unwrapped
+    before = (sim.data.qpos.copy(), sim.data.qvel.copy(), sim.data.time, sim.data.ctrl.copy())
+    with pytest.raises(ValueError, match=message):
+        state_env.step(action)
+    after = (sim.data.qpos, sim.data.qvel, sim.data.time, sim.data.ctrl)
+    assert all(np.array_equal(a, b) for a, b in zip(before, after))
+    obs, *_ = state_env.step(np.zeros(7))  # the env goes on after a refused command
+    assert np.all(np.isfinite(obs["proprio"]))
+
+
+HEADLESS_SCRIPT = """
+import os, sys
+import gymnasium as gym
+import sb3_simplified_q.envs
+env = gym.make("VacuumGrasp-v0")
+obs, _ = env.reset(seed=0)
+print(os.environ.get("MUJOCO_GL"), obs["image"].shape, int(obs["image"].std() > 0))
+"""
+
+
+def _run_without_display(script, **env_vars):
+    import os
+    import subprocess
+    import sys
+
+    env = {key: value for key, value in os.environ.items() if key not in ("MUJOCO_GL", "PYOPENGL_PLATFORM", "DISPLAY")}
+    env.pop("WAYLAND_DISPLAY", None)
+    env.update(env_vars)
+    return subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=120)
+
+
+def test_headless_backend_chosen_without_display():
+    """With neither MUJOCO_GL nor a display, the env picks a headless backend and renders its image."""
+    result = _run_without_display(HEADLESS_SCRIPT)
+    assert result.returncode == 0, result.stderr
+    backend, image = result.stdout.strip().split("\n")[-1].split(" ", 1)
+    assert backend in ("egl", "osmesa") and image == "(64, 64, 3) 1"  # a rendered, non-blank wrist image
+
+
+def test_user_gl_setting_wins_and_a_failure_names_the_variable():
+    # glfw cannot open a context without a display: the error says what to set instead
+    result = _run_without_display(HEADLESS_SCRIPT, MUJOCO_GL="glfw")
+    assert result.returncode != 0
+    assert "RuntimeError: MuJoCo could not create an OpenGL context (MUJOCO_GL=glfw)" in result.stderr
+    assert "set MUJOCO_GL=egl" in result.stderr and "MUJOCO_GL=osmesa" in result.stderr
+
+
+def test_no_headless_library_leaves_the_setting_alone(monkeypatch):
+    import os
+    import sys
+
+    from sb3_simplified_q.envs import headless
+
+    for name in ("MUJOCO_GL", "PYOPENGL_PLATFORM", "DISPLAY", "WAYLAND_DISPLAY"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setattr(sys, "platform", "linux")
+    monkeypatch.delitem(sys.modules, "mujoco", raising=False)  # as before MuJoCo is imported
+    monkeypatch.setattr(headless.ctypes.util, "find_library", lambda name: "libOSMesa.so" if name == "OSMesa" else None)
+    assert headless.configure_headless_rendering() == "osmesa"
+    monkeypatch.delenv("MUJOCO_GL")
+    monkeypatch.setattr(headless.ctypes.util, "find_library", lambda name: None)
+    assert headless.configure_headless_rendering() is None and "MUJOCO_GL" not in os.environ
+    monkeypatch.setenv("MUJOCO_GL", "glx")
+    assert headless.configure_headless_rendering() == "glx"  # the user's setting is kept

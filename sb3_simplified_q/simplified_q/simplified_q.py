@@ -55,9 +55,9 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
 
     Paper: https://openreview.net/forum?id=... (ICLR 2025). Defaults follow its appendix: batch 512 (256
     demo + 256 online), one gradient step per env step collected, run after every episode (60 after a
-    60-step attempt), 3-step returns, uniform CQL proposal with the distance-weighted penalty; with
-    demonstrations ``"auto"`` gives its ``cql_alpha=1`` and ``ntk_coef=0.2``, without them online-RL
-    settings (``cql_alpha=0``, ``ntk_coef=0.01``).
+    60-step attempt), uniform CQL proposal with the distance-weighted penalty; with
+    demonstrations ``"auto"`` gives its ``cql_alpha=1``, ``ntk_coef=0.2`` and 3-step returns, without them
+    online-RL settings (``cql_alpha=0``, ``ntk_coef=0.01``, 1-step returns as SAC).
 
     :param policy: The policy model to use (MlpPolicy, CnnPolicy, MultiInputPolicy)
     :param env: The environment to learn from (if registered in Gym, can be str)
@@ -78,7 +78,8 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
         (``n_steps`` and ``gamma`` are filled in for the package's buffers)
     :param optimize_memory_usage: Accepted for SB3 compatibility: the package's buffers always store each observation
         once (with SB3's buffers it selects their memory-efficient variant)
-    :param n_steps: Number of steps of the N-step return
+    :param n_steps: Number of steps of the N-step return; ``"auto"`` (default): the paper's 3 with demonstrations,
+        else 1 (as SAC)
     :param ent_coef: Entropy regularization coefficient, ``"auto"`` (or ``"auto_0.1"``) to learn it as in SAC
     :param target_entropy: target entropy when learning ``ent_coef``
     :param cql_alpha: Coefficient of the CQL penalty (0 disables it); ``"auto"`` (default): the paper's 1.0 when the
@@ -139,7 +140,7 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
         optimize_memory_usage: bool = False,
-        n_steps: int = 3,
+        n_steps: int | str = "auto",
         ent_coef: str | float = "auto",
         target_entropy: str | float = "auto",
         cql_alpha: float | str = "auto",
@@ -169,8 +170,10 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
     ):
         _check_auto(cql_alpha=cql_alpha, ntk_coef=ntk_coef)
         _check_coefficients(dr3_coef=dr3_coef, tau=tau)
-        if n_steps < 1:
-            raise ValueError(f"n_steps must be at least 1, got {n_steps}")
+        if n_steps != "auto" and (isinstance(n_steps, str) or n_steps < 1):
+            raise ValueError(f"n_steps must be 'auto' or at least 1, got {n_steps!r}")
+        has_demos = demos is not None
+        auto_n_steps = _resolve_auto(cql_alpha, ntk_coef, n_steps, has_demos=has_demos)[2]
         if cql_mode not in CQL_MODES:
             raise ValueError(f"Unknown cql_mode {cql_mode!r}, expected one of {CQL_MODES}")
         if ntk_mode not in NTK_MODES:
@@ -194,7 +197,7 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
             replay_buffer_class=replay_buffer_class,
             replay_buffer_kwargs=replay_buffer_kwargs,
             optimize_memory_usage=optimize_memory_usage,
-            n_steps=n_steps,
+            n_steps=auto_n_steps,
             policy_kwargs=policy_kwargs,
             stats_window_size=stats_window_size,
             tensorboard_log=tensorboard_log,
@@ -216,7 +219,8 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
         # existed keep their saved numbers)
         self.cql_alpha_setting: float | str | None = cql_alpha if _init_setup_model else None
         self.ntk_coef_setting: float | str | None = ntk_coef if _init_setup_model else None
-        self.cql_alpha, self.ntk_coef = _resolve_auto(cql_alpha, ntk_coef, has_demos=demos is not None)
+        self.n_steps_setting: int | str | None = n_steps if _init_setup_model else None
+        self.cql_alpha, self.ntk_coef, self.n_steps = _resolve_auto(cql_alpha, ntk_coef, n_steps, has_demos=has_demos)
         self.cql_mode = cql_mode
         self.cql_n_actions = cql_n_actions
         self.ntk_mode = ntk_mode
@@ -260,6 +264,9 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
             self.replay_buffer_class = (
                 DictDemoReplayBuffer if isinstance(self.observation_space, spaces.Dict) else DemoReplayBuffer
             )
+        if not hasattr(self, "_buffer_takes_n_steps"):  # (a loaded model has it, and n_steps in replay_buffer_kwargs)
+            #: The model sets its buffer's n_steps (unless replay_buffer_kwargs does)
+            self._buffer_takes_n_steps = "n_steps" not in self.replay_buffer_kwargs
         if issubclass(self.replay_buffer_class, (DemoReplayBuffer, DictDemoReplayBuffer)):
             self.replay_buffer_kwargs = {"n_steps": self.n_steps, "gamma": self.gamma, **self.replay_buffer_kwargs}
         n_steps, self.n_steps = self.n_steps, 1  # our buffers take n_steps themselves: silence SB3's warning
@@ -290,23 +297,30 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
         self._resolve_auto_coefficients()
 
     def has_demos(self) -> bool:
-        """:return: Whether the model learns from demonstrations (its demo store holds some, or ``demos`` are set)"""
+        """
+        :return: Whether the model learns from demonstrations: ``demos`` are set, or its demo store held some when it
+            was set up or started to learn (and so, once true, also after ``load`` without the replay buffer)
+        """
         demo_size = getattr(self.replay_buffer, "demo_size", None)
-        if demo_size is not None and demo_size() > 0:
-            return True
-        return self.demo_paths is not None or self._demo_dataset is not None
+        if (demo_size is not None and demo_size() > 0) or self.demo_paths is not None or self._demo_dataset is not None:
+            self._had_demos = True
+        return getattr(self, "_had_demos", False)
 
     def _resolve_auto_coefficients(self) -> None:
         """Set ``cql_alpha`` and ``ntk_coef`` given as ``"auto"`` from whether there are demonstrations now."""
-        cql_setting, ntk_setting = getattr(self, "cql_alpha_setting", None), getattr(self, "ntk_coef_setting", None)
-        cql_alpha, ntk_coef = _resolve_auto(
-            self.cql_alpha if cql_setting is None else cql_setting,
-            self.ntk_coef if ntk_setting is None else ntk_setting,
+        settings = [getattr(self, f"{name}_setting", None) for name in ("cql_alpha", "ntk_coef", "n_steps")]
+        resolved = _resolve_auto(
+            *(current if setting is None else setting for setting, current in zip(settings, self._auto_values())),
             has_demos=self.has_demos(),
         )
-        if self.verbose >= 1 and (cql_alpha, ntk_coef) != (self.cql_alpha, self.ntk_coef):
-            print(f"{type(self).__name__}: cql_alpha={cql_alpha}, ntk_coef={ntk_coef}")
-        self.cql_alpha, self.ntk_coef = cql_alpha, ntk_coef
+        if self.verbose >= 1 and resolved != self._auto_values():
+            print(f"{type(self).__name__}: cql_alpha={resolved[0]}, ntk_coef={resolved[1]}, n_steps={resolved[2]}")
+        self.cql_alpha, self.ntk_coef, self.n_steps = resolved
+        if self._buffer_takes_n_steps and hasattr(self.replay_buffer, "add_demos"):
+            self.replay_buffer.n_steps = self.n_steps  # returns are computed at sample time
+
+    def _auto_values(self) -> tuple[float, float, int]:
+        return self.cql_alpha, self.ntk_coef, self.n_steps
 
     def _setup_learn(
         self,
@@ -558,18 +572,21 @@ def _requires_grad(parameters: list[th.nn.Parameter], flag: bool) -> Iterator[No
             param.requires_grad_(not flag)
 
 
-#: ``cql_alpha`` and ``ntk_coef`` that ``"auto"`` gives with demonstrations: the paper's offline-to-online settings
-AUTO_WITH_DEMOS: dict[str, float] = {"cql_alpha": 1.0, "ntk_coef": 0.2}
-#: ... and without: online RL from scratch, where the CQL penalty only holds the critic down and a small beta suffices
-AUTO_WITHOUT_DEMOS: dict[str, float] = {"cql_alpha": 0.0, "ntk_coef": 0.01}
+#: What ``"auto"`` gives with demonstrations: the paper's offline-to-online settings
+AUTO_WITH_DEMOS: dict[str, float] = {"cql_alpha": 1.0, "ntk_coef": 0.2, "n_steps": 3}
+#: ... and without: online RL from scratch as SAC does it (no CQL penalty, 1-step returns) with a small beta
+AUTO_WITHOUT_DEMOS: dict[str, float] = {"cql_alpha": 0.0, "ntk_coef": 0.01, "n_steps": 1}
 
 
-def _resolve_auto(cql_alpha: float | str, ntk_coef: float | str, has_demos: bool) -> tuple[float, float]:
-    """The values of ``cql_alpha`` and ``ntk_coef`` in use: numbers as given, ``"auto"`` from ``has_demos``."""
+def _resolve_auto(
+    cql_alpha: float | str, ntk_coef: float | str, n_steps: int | str, has_demos: bool
+) -> tuple[float, float, int]:
+    """The values of ``cql_alpha``, ``ntk_coef`` and ``n_steps`` in use: as given, or ``"auto"`` from ``has_demos``."""
     auto = AUTO_WITH_DEMOS if has_demos else AUTO_WITHOUT_DEMOS
     return (
         auto["cql_alpha"] if cql_alpha == "auto" else float(cql_alpha),
         auto["ntk_coef"] if ntk_coef == "auto" else float(ntk_coef),
+        int(auto["n_steps"] if n_steps == "auto" else n_steps),
     )
 
 

@@ -1,0 +1,140 @@
+"""
+Stable-Baselines3's own tests with the package's algorithms in SAC's place.
+
+The ``upstream_test_*.py`` files are SB3 2.9.2's test files (MIT licence, see LICENSE), unchanged but for one line:
+they import ``SAC`` from ``sb3_upstream_algorithm``. Each file is collected once per algorithm of ``ALGORITHMS``,
+with that module's ``SAC`` bound to the algorithm, under the node ``<file>::<algorithm>``. Of each file only the
+cases that SAC runs upstream are kept: those parametrised with ``SAC``, and the unparametrised ones whose code names
+``SAC``; the cases of the other SB3 algorithms are deselected.
+
+Exclusions (``EXCLUDED``, skipped with the reason): the cases that read ``model.critic_target``, for the
+algorithms that have no target network by design (``SimplifiedQ``, ``CrossQCQL``).
+
+``SimplifiedQ`` runs all the files; the baselines run ``BASELINE_FILES``, a cheaper subset that covers what their
+presets change (target critic, LayerNorm and batch renormalisation in the critic, DR3's regulariser): saving and
+loading, callbacks, predict, train/eval mode and determinism. ``SB3_UPSTREAM_ALGOS=all`` runs every file for every
+algorithm (``SB3_UPSTREAM_ALGOS=cql,dr3`` selects algorithms).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import inspect
+import os
+import sys
+import types
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from sb3_simplified_q import CQL, DR3, SACLN, CrossQCQL, SimplifiedQ
+
+ALGORITHMS: dict[str, type] = {
+    "simplified_q": SimplifiedQ,
+    "cql": CQL,
+    "dr3": DR3,
+    "sac_ln": SACLN,
+    "crossq_cql": CrossQCQL,
+}
+NO_TARGET_NETWORK = ("simplified_q", "crossq_cql")
+BASELINE_FILES = (
+    "upstream_test_save_load.py",
+    "upstream_test_callbacks.py",
+    "upstream_test_predict.py",
+    "upstream_test_train_eval_mode.py",
+    "upstream_test_deterministic.py",
+)
+#: (file, test name) -> why it is skipped, for the algorithms without a target network
+EXCLUDED: dict[tuple[str, str], str] = {
+    ("upstream_test_train_eval_mode.py", "test_sac_train_with_batch_norm"): "reads model.critic_target",
+    ("upstream_test_train_eval_mode.py", "test_offpolicy_collect_rollout_batch_norm"): "reads model.critic_target",
+    ("upstream_test_train_eval_mode.py", "test_predict_with_dropout_batch_norm"): "reads model.critic_target",
+}
+
+
+def selected_algorithms(file_name: str) -> list[str]:
+    """The algorithms that run a vendored file (``SB3_UPSTREAM_ALGOS`` overrides the default selection)."""
+    chosen = os.environ.get("SB3_UPSTREAM_ALGOS", "")
+    if chosen == "all":
+        return list(ALGORITHMS)
+    if chosen:
+        unknown = set(chosen.split(",")) - set(ALGORITHMS)
+        if unknown:
+            raise pytest.UsageError(f"SB3_UPSTREAM_ALGOS: unknown algorithms {sorted(unknown)}, expected {list(ALGORITHMS)}")
+        return chosen.split(",")
+    return ["simplified_q"] + ([name for name in ALGORITHMS if name != "simplified_q"] if file_name in BASELINE_FILES else [])
+
+
+class AlgorithmModule(pytest.Module):
+    """A vendored file imported with ``SAC`` bound to one algorithm."""
+
+    algorithm: str
+
+    def _getobj(self) -> types.ModuleType:
+        name = f"sb3_upstream.{self.path.stem}.{self.algorithm}"
+        if name in sys.modules:
+            return sys.modules[name]
+        binding = types.ModuleType("sb3_upstream_algorithm")
+        binding.SAC = ALGORITHMS[self.algorithm]  # type: ignore[attr-defined]
+        spec = importlib.util.spec_from_file_location(name, self.path)
+        assert spec is not None and spec.loader is not None
+        module = importlib.util.module_from_spec(spec)
+        previous = sys.modules.get("sb3_upstream_algorithm")
+        sys.modules["sb3_upstream_algorithm"] = binding
+        try:
+            spec.loader.exec_module(module)
+        finally:
+            if previous is None:
+                sys.modules.pop("sb3_upstream_algorithm", None)
+            else:
+                sys.modules["sb3_upstream_algorithm"] = previous
+        sys.modules[name] = module
+        return module
+
+
+class UpstreamFile(pytest.File):
+    """A vendored file: one module per algorithm."""
+
+    def collect(self) -> list[AlgorithmModule]:
+        modules = []
+        for algorithm in selected_algorithms(self.path.name):
+            module = AlgorithmModule.from_parent(self, path=self.path, name=algorithm, nodeid=f"{self.nodeid}::{algorithm}")
+            module.algorithm = algorithm
+            modules.append(module)
+        return modules
+
+
+def pytest_collect_file(file_path: Path, parent: pytest.Collector) -> pytest.Collector | None:
+    if file_path.name.startswith("upstream_test_") and file_path.suffix == ".py":
+        return UpstreamFile.from_parent(parent, path=file_path)
+    return None
+
+
+def _runs_with_sac(item: pytest.Function, algorithm: type) -> bool:
+    """Whether SAC runs this case upstream: parametrised with SAC, or naming SAC without an algorithm parameter."""
+    params: dict[str, Any] = getattr(getattr(item, "callspec", None), "params", {})
+    classes = [value for value in params.values() if isinstance(value, type) and hasattr(value, "learn")]
+    if classes:
+        return algorithm in classes
+    return "SAC" in inspect.getsource(item.function)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    kept, deselected = [], []
+    for item in items:
+        module = item.getparent(AlgorithmModule)
+        if module is None:
+            kept.append(item)
+            continue
+        assert isinstance(item, pytest.Function)
+        if not _runs_with_sac(item, ALGORITHMS[module.algorithm]):
+            deselected.append(item)
+            continue
+        reason = EXCLUDED.get((module.path.name, item.originalname))
+        if reason is not None and module.algorithm in NO_TARGET_NETWORK:
+            item.add_marker(pytest.mark.skip(reason=f"{module.algorithm} has no target network by design: the test {reason}"))
+        kept.append(item)
+    if deselected:
+        config.hook.pytest_deselected(items=deselected)
+        items[:] = kept
