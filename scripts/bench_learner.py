@@ -38,6 +38,8 @@ from sb3_simplified_q.common.extractors import ImageEncoder, image_policy_kwargs
 from sb3_simplified_q.common.latent_cache import LatentCacheReplayBuffer
 from sb3_simplified_q.simplified_q.policies import make_feature_trunk
 
+#: The paper's update (CQL penalty, beta 0.2, 3-step returns): what "auto" gives with demos, set here explicitly
+PAPER: dict = {"cql_alpha": 1.0, "ntk_coef": 0.2, "n_steps": 3}
 CPU_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_tile", "amx_bf16")
 
 
@@ -193,9 +195,11 @@ def main() -> None:
         width, batch = [256, 256], 256
         env = BenchEnv(image=False)
         models = {
-            "SimplifiedQ": SimplifiedQ("MlpPolicy", env, batch_size=batch, policy_kwargs=dict(net_arch=width), seed=0),
+            "SimplifiedQ": SimplifiedQ(
+                "MlpPolicy", env, batch_size=batch, policy_kwargs=dict(net_arch=width), seed=0, **PAPER
+            ),
             "SimplifiedQ-bf16": SimplifiedQ(
-                "MlpPolicy", env, batch_size=batch, policy_kwargs=dict(net_arch=width, mixed_precision="bf16"), seed=0
+                "MlpPolicy", env, batch_size=batch, policy_kwargs=dict(net_arch=width, mixed_precision="bf16"), seed=0, **PAPER
             ),
             "SAC": SAC("MlpPolicy", env, batch_size=batch, policy_kwargs=dict(net_arch=width), seed=0),
             "CrossQ": CrossQ("MlpPolicy", env, batch_size=batch, policy_kwargs=dict(net_arch=width), seed=0),
@@ -221,6 +225,7 @@ def main() -> None:
             policy_kwargs=image_policy_kwargs("frozen", checkpoint, **kwargs),
             replay_buffer_class=LatentCacheReplayBuffer,
             seed=0,
+            **PAPER,
         )
 
     if "b" not in args.skip:
@@ -242,7 +247,7 @@ def main() -> None:
 
     if "c" not in args.skip or "d" not in args.skip:
         batch = 512
-        e2e_kwargs = dict(batch_size=batch, buffer_size=5000, seed=0)
+        e2e_kwargs = dict(batch_size=batch, buffer_size=5000, seed=0, **PAPER)
         models = {
             "frozen-cache": frozen(batch),
             "frozen-cache-bf16": frozen(batch, mixed_precision="bf16"),

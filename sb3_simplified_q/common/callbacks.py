@@ -77,7 +77,8 @@ class EpisodeLogCallback(BaseCallback):
     A resumed run appends to the same file: rows of episodes the model has not counted (those logged after the
     checkpoint it was loaded from, ``episode >= model._episode_num``) are cut first, so that each episode appears
     once. ``time`` is the wall time in seconds since the callback's first phase started (offline phase included);
-    a resumed run continues it from the last row kept.
+    a resumed run continues it from the last row kept. (A run that restarts its episode count on an existing log,
+    ``reset_num_timesteps=True``, likewise replaces the rows from its first episode on: give each run its own file.)
 
     :param log_path: CSV file of the episode log (``None``: logger only)
     :param window: Number of episodes of the rates (default: the model's ``stats_window_size``, so that

@@ -351,6 +351,20 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
         finally:
             self.optimize_memory_usage = optimize_memory_usage
 
+    @property
+    def lr_schedule(self) -> Schedule:
+        """The learning-rate schedule in use (``train`` selects the offline or the online one)."""
+        return self._lr_schedule
+
+    @lr_schedule.setter
+    def lr_schedule(self, schedule: Schedule) -> None:
+        # A schedule other than the two phases' (SB3's setup, or a user's ``model.lr_schedule = ...``) sets both phases
+        if schedule is not getattr(self, "offline_lr_schedule", None) and schedule is not getattr(
+            self, "online_lr_schedule", None
+        ):
+            self.offline_lr_schedule = self.online_lr_schedule = schedule
+        self._lr_schedule = schedule
+
     def _setup_lr_schedule(self) -> None:
         super()._setup_lr_schedule()
         self.offline_lr_schedule = self.lr_schedule
