@@ -262,6 +262,7 @@ def test_learns_pendulum():
         learning_starts=500,
         ntk_coef=0.01,
         cql_alpha=0.0,
+        n_steps=3,  # the measured figures are with 3-step returns
         policy_kwargs=dict(net_arch=[64, 64]),
         seed=0,
     )
@@ -322,3 +323,15 @@ def test_optimize_memory_usage_is_accepted():
         model.learn(10)  # a new run (reset_num_timesteps) resets the env: the running episode is ended
     # as SB3 marks the last stored step done; the new episode starts after the final frame of the first
     assert model.replay_buffer.dones[9, 0] == 1 and model.replay_buffer.online_size() == 20
+
+
+def test_assigned_lr_schedule_is_used():
+    """As in SB3, ``model.lr_schedule = ...`` sets the learning rate (of both phases)."""
+    model = SimplifiedQ("MlpPolicy", "Pendulum-v1", online_learning_rate=1e-3, **SMALL)
+    model.learn(20)
+    assert model.critic.optimizer.param_groups[0]["lr"] == pytest.approx(1e-3)
+    model.lr_schedule = lambda _: 0.0
+    before = [param.detach().clone() for param in model.critic.parameters()]
+    model.train(gradient_steps=1, batch_size=8)
+    assert model.critic.optimizer.param_groups[0]["lr"] == 0.0
+    assert all(th.equal(a, b) for a, b in zip(before, model.critic.parameters()))

@@ -7,8 +7,9 @@ with that module's ``SAC`` bound to the algorithm, under the node ``<file>::<alg
 cases that SAC runs upstream are kept: those parametrised with ``SAC``, and the unparametrised ones whose code names
 ``SAC``; the cases of the other SB3 algorithms are deselected.
 
-Exclusions (``EXCLUDED``, skipped with the reason): the cases that read ``model.critic_target``, for the
-algorithms that have no target network by design (``SimplifiedQ``, ``CrossQCQL``).
+Exclusions (``EXCLUDED``, skipped with the reason): the cases that read ``model.critic_target``
+(``test_features_extractor_target_net`` and three train/eval-mode cases), for the algorithms that have no target
+network by design (``SimplifiedQ``, ``CrossQCQL``).
 
 ``SimplifiedQ`` runs all the files; the baselines run ``BASELINE_FILES``, a cheaper subset that covers what their
 presets change (target critic, LayerNorm and batch renormalisation in the critic, DR3's regulariser): saving and
@@ -26,7 +27,9 @@ import types
 from pathlib import Path
 from typing import Any
 
+import cloudpickle
 import pytest
+from stable_baselines3 import SAC
 
 from sb3_simplified_q import CQL, DR3, SACLN, CrossQCQL, SimplifiedQ
 
@@ -37,6 +40,8 @@ ALGORITHMS: dict[str, type] = {
     "sac_ln": SACLN,
     "crossq_cql": CrossQCQL,
 }
+#: SB3's own SAC, for reference runs only (``SB3_UPSTREAM_ALGOS=sac``): the same selection of cases
+REFERENCE: dict[str, type] = {"sac": SAC}
 NO_TARGET_NETWORK = ("simplified_q", "crossq_cql")
 BASELINE_FILES = (
     "upstream_test_save_load.py",
@@ -47,6 +52,7 @@ BASELINE_FILES = (
 )
 #: (file, test name) -> why it is skipped, for the algorithms without a target network
 EXCLUDED: dict[tuple[str, str], str] = {
+    ("upstream_test_cnn.py", "test_features_extractor_target_net"): "compares model.critic with model.critic_target",
     ("upstream_test_train_eval_mode.py", "test_sac_train_with_batch_norm"): "reads model.critic_target",
     ("upstream_test_train_eval_mode.py", "test_offpolicy_collect_rollout_batch_norm"): "reads model.critic_target",
     ("upstream_test_train_eval_mode.py", "test_predict_with_dropout_batch_norm"): "reads model.critic_target",
@@ -59,11 +65,18 @@ def selected_algorithms(file_name: str) -> list[str]:
     if chosen == "all":
         return list(ALGORITHMS)
     if chosen:
-        unknown = set(chosen.split(",")) - set(ALGORITHMS)
+        unknown = set(chosen.split(",")) - set(ALGORITHMS) - set(REFERENCE)
         if unknown:
-            raise pytest.UsageError(f"SB3_UPSTREAM_ALGOS: unknown algorithms {sorted(unknown)}, expected {list(ALGORITHMS)}")
+            raise pytest.UsageError(
+                f"SB3_UPSTREAM_ALGOS: unknown algorithms {sorted(unknown)}, expected some of {[*ALGORITHMS, *REFERENCE]}"
+            )
         return chosen.split(",")
     return ["simplified_q"] + ([name for name in ALGORITHMS if name != "simplified_q"] if file_name in BASELINE_FILES else [])
+
+
+def algorithm_class(name: str) -> type:
+    """:return: The class run under a name of ``ALGORITHMS`` or ``REFERENCE``"""
+    return ALGORITHMS.get(name) or REFERENCE[name]
 
 
 class AlgorithmModule(pytest.Module):
@@ -76,7 +89,7 @@ class AlgorithmModule(pytest.Module):
         if name in sys.modules:
             return sys.modules[name]
         binding = types.ModuleType("sb3_upstream_algorithm")
-        binding.SAC = ALGORITHMS[self.algorithm]  # type: ignore[attr-defined]
+        binding.SAC = algorithm_class(self.algorithm)  # type: ignore[attr-defined]
         spec = importlib.util.spec_from_file_location(name, self.path)
         assert spec is not None and spec.loader is not None
         module = importlib.util.module_from_spec(spec)
@@ -90,6 +103,8 @@ class AlgorithmModule(pytest.Module):
             else:
                 sys.modules["sb3_upstream_algorithm"] = previous
         sys.modules[name] = module
+        # The module cannot be imported by name: env factories sent to SubprocVecEnv workers travel by value
+        cloudpickle.register_pickle_by_value(module)
         return module
 
 
@@ -128,7 +143,7 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             kept.append(item)
             continue
         assert isinstance(item, pytest.Function)
-        if not _runs_with_sac(item, ALGORITHMS[module.algorithm]):
+        if not _runs_with_sac(item, algorithm_class(module.algorithm)):
             deselected.append(item)
             continue
         reason = EXCLUDED.get((module.path.name, item.originalname))
