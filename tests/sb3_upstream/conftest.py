@@ -9,7 +9,9 @@ cases that SAC runs upstream are kept: those parametrised with ``SAC``, and the 
 
 Exclusions (``EXCLUDED``, skipped with the reason): the cases that read ``model.critic_target``
 (``test_features_extractor_target_net`` and three train/eval-mode cases), for the algorithms that have no target
-network by design (``SimplifiedQ``, ``CrossQCQL``).
+network by design (``SimplifiedQ``, ``CrossQCQL``); and for ``CrossQCQL`` the two save/load cases that fill every
+state-dict entry with ``th.rand_like``, which fails on batch renormalisation's integer step counter (sb3-contrib's
+CrossQ fails them the same way).
 
 ``SimplifiedQ`` runs all the files; the baselines run ``BASELINE_FILES``, a cheaper subset that covers what their
 presets change (target critic, LayerNorm and batch renormalisation in the critic, DR3's regulariser): saving and
@@ -29,6 +31,7 @@ from typing import Any
 
 import cloudpickle
 import pytest
+from sb3_contrib import CrossQ
 from stable_baselines3 import SAC
 
 from sb3_simplified_q import CQL, DR3, SACLN, CrossQCQL, SimplifiedQ
@@ -40,8 +43,8 @@ ALGORITHMS: dict[str, type] = {
     "sac_ln": SACLN,
     "crossq_cql": CrossQCQL,
 }
-#: SB3's own SAC, for reference runs only (``SB3_UPSTREAM_ALGOS=sac``): the same selection of cases
-REFERENCE: dict[str, type] = {"sac": SAC}
+#: SB3's SAC and sb3-contrib's CrossQ, for reference runs only (``SB3_UPSTREAM_ALGOS=sac``): the same cases
+REFERENCE: dict[str, type] = {"sac": SAC, "crossq": CrossQ}
 NO_TARGET_NETWORK = ("simplified_q", "crossq_cql")
 BASELINE_FILES = (
     "upstream_test_save_load.py",
@@ -50,12 +53,17 @@ BASELINE_FILES = (
     "upstream_test_train_eval_mode.py",
     "upstream_test_deterministic.py",
 )
-#: (file, test name) -> why it is skipped, for the algorithms without a target network
-EXCLUDED: dict[tuple[str, str], str] = {
-    ("upstream_test_cnn.py", "test_features_extractor_target_net"): "compares model.critic with model.critic_target",
-    ("upstream_test_train_eval_mode.py", "test_sac_train_with_batch_norm"): "reads model.critic_target",
-    ("upstream_test_train_eval_mode.py", "test_offpolicy_collect_rollout_batch_norm"): "reads model.critic_target",
-    ("upstream_test_train_eval_mode.py", "test_predict_with_dropout_batch_norm"): "reads model.critic_target",
+#: (file, test name) -> (the algorithms that skip it, why)
+_CRITIC_TARGET = (NO_TARGET_NETWORK, "reads model.critic_target")
+EXCLUDED: dict[tuple[str, str], tuple[tuple[str, ...], str]] = {
+    ("upstream_test_cnn.py", "test_features_extractor_target_net"): (NO_TARGET_NETWORK, "compares critic and critic_target"),
+    ("upstream_test_train_eval_mode.py", "test_sac_train_with_batch_norm"): _CRITIC_TARGET,
+    ("upstream_test_train_eval_mode.py", "test_offpolicy_collect_rollout_batch_norm"): _CRITIC_TARGET,
+    ("upstream_test_train_eval_mode.py", "test_predict_with_dropout_batch_norm"): _CRITIC_TARGET,
+    # th.rand_like of every state-dict entry fails on batch renormalisation's integer step counter (torch's BatchNorm
+    # has one too); sb3-contrib's CrossQ fails these cases the same way (SB3_UPSTREAM_ALGOS=crossq)
+    ("upstream_test_save_load.py", "test_save_load"): (("crossq_cql",), "draws th.rand_like of an integer buffer"),
+    ("upstream_test_save_load.py", "test_save_load_policy"): (("crossq_cql",), "draws th.rand_like of an integer buffer"),
 }
 
 
@@ -120,9 +128,21 @@ class UpstreamFile(pytest.File):
         return modules
 
 
+def _is_upstream(path: Path) -> bool:
+    return path.name.startswith("upstream_test_") and path.suffix == ".py"
+
+
 def pytest_collect_file(file_path: Path, parent: pytest.Collector) -> pytest.Collector | None:
-    if file_path.name.startswith("upstream_test_") and file_path.suffix == ".py":
+    # (a file named on the command line goes through pytest_pycollect_makemodule instead)
+    if _is_upstream(file_path) and not parent.session.isinitpath(file_path):
         return UpstreamFile.from_parent(parent, path=file_path)
+    return None
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_pycollect_makemodule(module_path: Path, parent: pytest.Collector) -> pytest.Collector | None:
+    if _is_upstream(module_path):
+        return UpstreamFile.from_parent(parent, path=module_path)
     return None
 
 
@@ -146,9 +166,10 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         if not _runs_with_sac(item, algorithm_class(module.algorithm)):
             deselected.append(item)
             continue
-        reason = EXCLUDED.get((module.path.name, item.originalname))
-        if reason is not None and module.algorithm in NO_TARGET_NETWORK:
-            item.add_marker(pytest.mark.skip(reason=f"{module.algorithm} has no target network by design: the test {reason}"))
+        excluded, reason = EXCLUDED.get((module.path.name, item.originalname), ((), ""))
+        if module.algorithm in excluded:
+            why = "has no target network by design" if module.algorithm in NO_TARGET_NETWORK else "uses batch renormalisation"
+            item.add_marker(pytest.mark.skip(reason=f"{module.algorithm} {why}: the test {reason}"))
         kept.append(item)
     if deselected:
         config.hook.pytest_deselected(items=deselected)
