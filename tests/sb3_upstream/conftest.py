@@ -54,16 +54,20 @@ BASELINE_FILES = (
     "upstream_test_deterministic.py",
 )
 #: (file, test name) -> (the algorithms that skip it, why)
-_CRITIC_TARGET = (NO_TARGET_NETWORK, "reads model.critic_target")
+_CRITIC_TARGET = (NO_TARGET_NETWORK, "no target network by design: the test reads model.critic_target")
+_RAND_LIKE = "batch renormalisation has an integer step counter: the test draws th.rand_like of every state-dict entry"
 EXCLUDED: dict[tuple[str, str], tuple[tuple[str, ...], str]] = {
-    ("upstream_test_cnn.py", "test_features_extractor_target_net"): (NO_TARGET_NETWORK, "compares critic and critic_target"),
+    ("upstream_test_cnn.py", "test_features_extractor_target_net"): (
+        NO_TARGET_NETWORK,
+        "no target network by design: the test compares critic and critic_target",
+    ),
     ("upstream_test_train_eval_mode.py", "test_sac_train_with_batch_norm"): _CRITIC_TARGET,
     ("upstream_test_train_eval_mode.py", "test_offpolicy_collect_rollout_batch_norm"): _CRITIC_TARGET,
     ("upstream_test_train_eval_mode.py", "test_predict_with_dropout_batch_norm"): _CRITIC_TARGET,
     # th.rand_like of every state-dict entry fails on batch renormalisation's integer step counter (torch's BatchNorm
     # has one too); sb3-contrib's CrossQ fails these cases the same way (SB3_UPSTREAM_ALGOS=crossq)
-    ("upstream_test_save_load.py", "test_save_load"): (("crossq_cql",), "draws th.rand_like of an integer buffer"),
-    ("upstream_test_save_load.py", "test_save_load_policy"): (("crossq_cql",), "draws th.rand_like of an integer buffer"),
+    ("upstream_test_save_load.py", "test_save_load"): (("crossq_cql",), _RAND_LIKE),
+    ("upstream_test_save_load.py", "test_save_load_policy"): (("crossq_cql",), _RAND_LIKE),
 }
 
 
@@ -168,8 +172,7 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             continue
         excluded, reason = EXCLUDED.get((module.path.name, item.originalname), ((), ""))
         if module.algorithm in excluded:
-            why = "has no target network by design" if module.algorithm in NO_TARGET_NETWORK else "uses batch renormalisation"
-            item.add_marker(pytest.mark.skip(reason=f"{module.algorithm} {why}: the test {reason}"))
+            item.add_marker(pytest.mark.skip(reason=f"{module.algorithm}: {reason}"))
         kept.append(item)
     if deselected:
         config.hook.pytest_deselected(items=deselected)
