@@ -41,7 +41,7 @@ class LatentCacheReplayBuffer(DictDemoReplayBuffer):
     :param action_space: Action space (``Box``)
     :param device: PyTorch device of the sampled tensors
     :param n_envs: Number of parallel environments
-    :param optimize_memory_usage: Must be False
+    :param optimize_memory_usage: Accepted for SB3 compatibility and ignored (observations are stored once)
     :param handle_timeout_termination: Treat ``info["TimeLimit.truncated"]`` as a truncation, as SB3 does
     :param augmented_copies: Latents of randomly shifted copies stored per image, used by augmented batches; needs to
         be positive when ``augment_offline`` or ``augment_online`` is on (ignored, and none stored, when both are off)

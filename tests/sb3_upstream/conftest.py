@@ -15,8 +15,8 @@ CrossQ fails them the same way).
 
 ``SimplifiedQ`` runs all the files; the baselines run ``BASELINE_FILES``, a cheaper subset that covers what their
 presets change (target critic, LayerNorm and batch renormalisation in the critic, DR3's regulariser): saving and
-loading, callbacks, predict, train/eval mode and determinism. ``SB3_UPSTREAM_ALGOS=all`` runs every file for every
-algorithm (``SB3_UPSTREAM_ALGOS=cql,dr3`` selects algorithms).
+loading, callbacks, train/eval mode and determinism (to fit CI's time budget). ``SB3_UPSTREAM_ALGOS=all`` runs
+every file for every algorithm (``SB3_UPSTREAM_ALGOS=cql,dr3`` selects algorithms).
 """
 
 from __future__ import annotations
@@ -46,10 +46,11 @@ ALGORITHMS: dict[str, type] = {
 #: SB3's SAC and sb3-contrib's CrossQ, for reference runs only (``SB3_UPSTREAM_ALGOS=sac``): the same cases
 REFERENCE: dict[str, type] = {"sac": SAC, "crossq": CrossQ}
 NO_TARGET_NETWORK = ("simplified_q", "crossq_cql")
+#: What the baselines' presets change is the critic (target critic and polyak updates, LayerNorm, batch
+#: renormalisation, DR3's term): these files exercise it; the actor and policy classes are SimplifiedQ's
 BASELINE_FILES = (
     "upstream_test_save_load.py",
     "upstream_test_callbacks.py",
-    "upstream_test_predict.py",
     "upstream_test_train_eval_mode.py",
     "upstream_test_deterministic.py",
 )
