@@ -296,6 +296,10 @@ def test_auto_settings_follow_the_demonstrations(tmp_path):
     late.replay_buffer.add_demos(demos)
     late.learn(5)
     assert (late.cql_alpha, late.ntk_coef, late.n_steps, late.replay_buffer.n_steps) == (1.0, 0.2, 3, 3)
+    offline = SimplifiedQ("MlpPolicy", "Pendulum-v1", batch_size=16, policy_kwargs=dict(net_arch=[8]))
+    offline.replay_buffer.add_demos(demos)
+    offline.learn_offline(2)  # an offline phase run directly also takes the settings of demos
+    assert (offline.cql_alpha, offline.ntk_coef, offline.n_steps) == (1.0, 0.2, 3)
     # the settings, not only the values, survive save and load
     late.save(tmp_path / "late.zip")
     loaded = SimplifiedQ.load(tmp_path / "late.zip")

@@ -307,7 +307,7 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
         return getattr(self, "_had_demos", False)
 
     def _resolve_auto_coefficients(self) -> None:
-        """Set ``cql_alpha`` and ``ntk_coef`` given as ``"auto"`` from whether there are demonstrations now."""
+        """Set ``cql_alpha``, ``ntk_coef`` and ``n_steps`` given as ``"auto"`` from whether there are demonstrations."""
         settings = [getattr(self, f"{name}_setting", None) for name in ("cql_alpha", "ntk_coef", "n_steps")]
         resolved = _resolve_auto(
             *(current if setting is None else setting for setting, current in zip(settings, self._auto_values())),
@@ -520,6 +520,11 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
             with th.no_grad():
                 self.logger.record("train/q_max", q_data.max().item())
                 self.logger.record("train/feature_dot_abs_mean", feature_dot_abs_mean(phi_data, phi_data).item())
+
+    def learn_offline(self: SelfSimplifiedQ, gradient_steps: int, *args: Any, **kwargs: Any) -> SelfSimplifiedQ:
+        """Train from the demo store only (see ``OfflinePhaseMixin.learn_offline``), with the ``"auto"`` settings of demos."""
+        self._resolve_auto_coefficients()  # demos may have been added to the buffer since the model was made
+        return super().learn_offline(gradient_steps, *args, **kwargs)
 
     def learn(
         self: SelfSimplifiedQ,
