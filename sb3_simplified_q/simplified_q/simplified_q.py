@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any, ClassVar, TypeVar
@@ -10,6 +11,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
@@ -52,8 +54,10 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
     - actor loss = ``mean(ent_coef * log pi(a~|s) - min_i Q_i(s, a~))``
 
     Paper: https://openreview.net/forum?id=... (ICLR 2025). Defaults follow its appendix: batch 512 (256
-    demo + 256 online), 60 gradient steps after every episode, 3-step returns, ``cql_alpha=1``,
-    ``ntk_coef=0.2``, uniform CQL proposal with the distance-weighted penalty.
+    demo + 256 online), one gradient step per env step collected, run after every episode (60 after a
+    60-step attempt), uniform CQL proposal with the distance-weighted penalty; with
+    demonstrations ``"auto"`` gives its ``cql_alpha=1``, ``ntk_coef=0.2`` and 3-step returns, without them
+    online-RL settings (``cql_alpha=0``, ``ntk_coef=0.01``, 1-step returns as SAC).
 
     :param policy: The policy model to use (MlpPolicy, CnnPolicy, MultiInputPolicy)
     :param env: The environment to learn from (if registered in Gym, can be str)
@@ -66,16 +70,20 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
     :param tau: the soft update coefficient of the target critic (only with ``use_target_network``)
     :param gamma: the discount factor
     :param train_freq: Update the model every ``train_freq`` steps, or a tuple like ``(1, "episode")``
-    :param gradient_steps: How many gradient steps to do after each rollout (``-1``: as many as env steps)
+    :param gradient_steps: How many gradient steps to do after each rollout; ``-1`` (default): as many as env steps
+        collected, so one update per env step whatever ``train_freq`` is (the paper's 60 after a 60-step attempt)
     :param action_noise: the action noise type (None by default)
     :param replay_buffer_class: Replay buffer class (default: ``DemoReplayBuffer`` / ``DictDemoReplayBuffer``)
     :param replay_buffer_kwargs: Keyword arguments to pass to the replay buffer on creation
         (``n_steps`` and ``gamma`` are filled in for the package's buffers)
-    :param optimize_memory_usage: Enable a memory efficient variant of SB3's replay buffer
-    :param n_steps: Number of steps of the N-step return
+    :param optimize_memory_usage: Accepted for SB3 compatibility: the package's buffers always store each observation
+        once (with SB3's buffers it selects their memory-efficient variant)
+    :param n_steps: Number of steps of the N-step return; ``"auto"`` (default): the paper's 3 with demonstrations,
+        else 1 (as SAC)
     :param ent_coef: Entropy regularization coefficient, ``"auto"`` (or ``"auto_0.1"``) to learn it as in SAC
     :param target_entropy: target entropy when learning ``ent_coef``
-    :param cql_alpha: Coefficient of the CQL penalty (0 disables it)
+    :param cql_alpha: Coefficient of the CQL penalty (0 disables it); ``"auto"`` (default): the paper's 1.0 when the
+        model has demonstrations (``demos`` or a non-empty demo store when ``learn()`` starts), else 0 (online RL)
     :param cql_mode: ``"weighted"`` (the paper's distance-weighted penalty), ``"logsumexp"`` (CQL(H) on uniform
         actions) or ``"robomimic"`` (the released code's CQL(H): ``cql_n_actions`` uniform, ``pi(s)`` and ``pi(s')``
         actions, all evaluated at ``s`` with their importance weights, no ``-log K``)
@@ -83,7 +91,8 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
     :param cql_target_gap: Learn a Lagrange multiplier on the CQL term that holds the penalty of each critic, times
         ``cql_alpha``, at this gap (5 in the released code); ``None``: the coefficient is ``cql_alpha`` alone
     :param cql_weight_lr: Learning rate of the CQL Lagrange multiplier (with ``cql_target_gap``)
-    :param ntk_coef: Coefficient beta of the NTK regulariser (0 disables it)
+    :param ntk_coef: Coefficient beta of the NTK regulariser (0 disables it); ``"auto"`` (default): the paper's 0.2
+        with demonstrations, else 0.01
     :param ntk_mode: ``"gram"`` (the released code: squared Gram matrix of ``[Phi(s_n, a_n); Phi(s, a_u)]``
         without its diagonal; the default, as it is what the paper's results were obtained with) or
         ``"cross"`` (the paper's equation: squared dot products of independently paired states)
@@ -135,20 +144,20 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
         tau: float = 0.005,
         gamma: float = 0.99,
         train_freq: int | tuple[int, str] = (1, "episode"),
-        gradient_steps: int = 60,
+        gradient_steps: int = -1,
         action_noise: ActionNoise | None = None,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
         optimize_memory_usage: bool = False,
-        n_steps: int = 3,
+        n_steps: int | str = "auto",
         ent_coef: str | float = "auto",
         target_entropy: str | float = "auto",
-        cql_alpha: float = 1.0,
+        cql_alpha: float | str = "auto",
         cql_mode: str = "weighted",
         cql_n_actions: int = 1,
         cql_target_gap: float | None = None,
         cql_weight_lr: float = 1e-3,
-        ntk_coef: float = 0.2,
+        ntk_coef: float | str = "auto",
         ntk_mode: str = "gram",
         dr3_coef: float = 0.0,
         use_target_network: bool = False,
@@ -171,16 +180,19 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
-        _check_coefficients(cql_alpha=cql_alpha, ntk_coef=ntk_coef, dr3_coef=dr3_coef, tau=tau)
-        if n_steps < 1:
-            raise ValueError(f"n_steps must be at least 1, got {n_steps}")
+        _check_auto(cql_alpha=cql_alpha, ntk_coef=ntk_coef)
+        _check_coefficients(dr3_coef=dr3_coef, tau=tau)
+        if n_steps != "auto" and (isinstance(n_steps, str) or n_steps < 1):
+            raise ValueError(f"n_steps must be 'auto' or at least 1, got {n_steps!r}")
+        has_demos = demos is not None
+        auto_n_steps = _resolve_auto(cql_alpha, ntk_coef, n_steps, has_demos=has_demos)[2]
         if cql_mode not in CQL_MODES:
             raise ValueError(f"Unknown cql_mode {cql_mode!r}, expected one of {CQL_MODES}")
         if ntk_mode not in NTK_MODES:
             raise ValueError(f"Unknown ntk_mode {ntk_mode!r}, expected one of {NTK_MODES}")
         if cql_n_actions < 1:
             raise ValueError(f"cql_n_actions must be at least 1, got {cql_n_actions}")
-        if cql_target_gap is not None and cql_alpha <= 0:
+        if cql_target_gap is not None and cql_alpha != "auto" and float(cql_alpha) <= 0:
             raise ValueError("cql_target_gap needs cql_alpha > 0 (the Lagrange multiplier scales the CQL penalty)")
         if cql_mode == "robomimic" and use_sde:
             raise ValueError("cql_mode='robomimic' samples the squashed Gaussian policy: it does not support use_sde")
@@ -202,7 +214,7 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
             replay_buffer_class=replay_buffer_class,
             replay_buffer_kwargs=replay_buffer_kwargs,
             optimize_memory_usage=optimize_memory_usage,
-            n_steps=n_steps,
+            n_steps=auto_n_steps,
             policy_kwargs=policy_kwargs,
             stats_window_size=stats_window_size,
             tensorboard_log=tensorboard_log,
@@ -219,7 +231,13 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
         self.log_ent_coef: th.Tensor | None = None
         self.ent_coef = ent_coef
         self.ent_coef_optimizer: th.optim.Adam | None = None
-        self.cql_alpha = cql_alpha
+        #: The arguments as given (``"auto"`` or a number); ``cql_alpha`` and ``ntk_coef`` hold the values in use
+        # (None while ``load`` builds the model: the saved settings are restored next; saves from before the settings
+        # existed keep their saved numbers)
+        self.cql_alpha_setting: float | str | None = cql_alpha if _init_setup_model else None
+        self.ntk_coef_setting: float | str | None = ntk_coef if _init_setup_model else None
+        self.n_steps_setting: int | str | None = n_steps if _init_setup_model else None
+        self.cql_alpha, self.ntk_coef, self.n_steps = _resolve_auto(cql_alpha, ntk_coef, n_steps, has_demos=has_demos)
         self.cql_mode = cql_mode
         self.cql_n_actions = cql_n_actions
         self.cql_target_gap = cql_target_gap
@@ -227,7 +245,6 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
         self.log_cql_weight: th.Tensor | None = None
         self.cql_weight_optimizer: th.optim.Adam | None = None
         self.actor_bc_coef = actor_bc_coef
-        self.ntk_coef = ntk_coef
         self.ntk_mode = ntk_mode
         self.dr3_coef = dr3_coef
         self.use_target_network = use_target_network
@@ -269,6 +286,9 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
             self.replay_buffer_class = (
                 DictDemoReplayBuffer if isinstance(self.observation_space, spaces.Dict) else DemoReplayBuffer
             )
+        if not hasattr(self, "_buffer_takes_n_steps"):  # (a loaded model has it, and n_steps in replay_buffer_kwargs)
+            #: The model sets its buffer's n_steps (unless replay_buffer_kwargs does)
+            self._buffer_takes_n_steps = "n_steps" not in self.replay_buffer_kwargs
         if issubclass(self.replay_buffer_class, (DemoReplayBuffer, DictDemoReplayBuffer)):
             self.replay_buffer_kwargs = {"n_steps": self.n_steps, "gamma": self.gamma, **self.replay_buffer_kwargs}
         n_steps, self.n_steps = self.n_steps, 1  # our buffers take n_steps themselves: silence SB3's warning
@@ -301,6 +321,76 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
         if hasattr(self.replay_buffer, "attach_encoder"):  # LatentCacheReplayBuffer: latents of the frozen encoder
             self.replay_buffer.attach_encoder(self.policy.latent_encoder())
         self._add_demos()
+        self._resolve_auto_coefficients()
+
+    def has_demos(self) -> bool:
+        """
+        :return: Whether the model learns from demonstrations: ``demos`` are set, or its demo store held some when it
+            was set up or started to learn (and so, once true, also after ``load`` without the replay buffer)
+        """
+        demo_size = getattr(self.replay_buffer, "demo_size", None)
+        if (demo_size is not None and demo_size() > 0) or self.demo_paths is not None or self._demo_dataset is not None:
+            self._had_demos = True
+        return getattr(self, "_had_demos", False)
+
+    def _resolve_auto_coefficients(self) -> None:
+        """Set ``cql_alpha``, ``ntk_coef`` and ``n_steps`` given as ``"auto"`` from whether there are demonstrations."""
+        settings = [getattr(self, f"{name}_setting", None) for name in ("cql_alpha", "ntk_coef", "n_steps")]
+        resolved = _resolve_auto(
+            *(current if setting is None else setting for setting, current in zip(settings, self._auto_values())),
+            has_demos=self.has_demos(),
+        )
+        if self.verbose >= 1 and resolved != self._auto_values():
+            print(f"{type(self).__name__}: cql_alpha={resolved[0]}, ntk_coef={resolved[1]}, n_steps={resolved[2]}")
+        self.cql_alpha, self.ntk_coef, self.n_steps = resolved
+        if self._buffer_takes_n_steps and hasattr(self.replay_buffer, "add_demos"):
+            self.replay_buffer.n_steps = self.n_steps  # returns are computed at sample time
+
+    def _auto_values(self) -> tuple[float, float, int]:
+        return self.cql_alpha, self.ntk_coef, self.n_steps
+
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ) -> tuple[int, BaseCallback]:
+        # SB3's optimize_memory_usage=True marks the last stored step as done when a new run resets the env; the
+        # package's buffers store observations once anyway and take the same care of the running episodes
+        optimize_memory_usage, self.optimize_memory_usage = self.optimize_memory_usage, False
+        try:
+            if (
+                optimize_memory_usage
+                and reset_num_timesteps
+                and hasattr(self.replay_buffer, "truncate_last_trajectory")
+                and self.replay_buffer.online_size() > 0
+            ):
+                warnings.warn(
+                    "The last trajectory in the replay buffer will be truncated, "
+                    "see https://github.com/DLR-RM/stable-baselines3/issues/46."
+                    "You should use `reset_num_timesteps=False` or `optimize_memory_usage=False`"
+                    "to avoid that issue."
+                )
+                self.replay_buffer.truncate_last_trajectory()
+            return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        finally:
+            self.optimize_memory_usage = optimize_memory_usage
+
+    @property
+    def lr_schedule(self) -> Schedule:
+        """The learning-rate schedule in use (``train`` selects the offline or the online one)."""
+        return self._lr_schedule
+
+    @lr_schedule.setter
+    def lr_schedule(self, schedule: Schedule) -> None:
+        # A schedule other than the two phases' (SB3's setup, or a user's ``model.lr_schedule = ...``) sets both phases
+        if schedule is not getattr(self, "offline_lr_schedule", None) and schedule is not getattr(
+            self, "online_lr_schedule", None
+        ):
+            self.offline_lr_schedule = self.online_lr_schedule = schedule
+        self._lr_schedule = schedule
 
     def _setup_lr_schedule(self) -> None:
         super()._setup_lr_schedule()
@@ -505,6 +595,11 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
         self.cql_weight_optimizer.step()
         return cql_weight.detach().reshape(())
 
+    def learn_offline(self: SelfSimplifiedQ, gradient_steps: int, *args: Any, **kwargs: Any) -> SelfSimplifiedQ:
+        """Train from the demo store only (see ``OfflinePhaseMixin.learn_offline``), with the ``"auto"`` settings of demos."""
+        self._resolve_auto_coefficients()  # demos may have been added to the buffer since the model was made
+        return super().learn_offline(gradient_steps, *args, **kwargs)
+
     def learn(
         self: SelfSimplifiedQ,
         total_timesteps: int,
@@ -518,6 +613,7 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
         Run the offline phase (once, if ``offline_gradient_steps`` is set and it has not run yet), then
         learn online for ``total_timesteps`` env steps. Parameters as SB3's ``learn``.
         """
+        self._resolve_auto_coefficients()  # demos may have been added to the buffer since the model was made
         remaining_offline = self.offline_gradient_steps - self._offline_steps_done
         custom_logger = self._custom_logger
         if remaining_offline > 0:
@@ -570,6 +666,32 @@ def _requires_grad(parameters: list[th.nn.Parameter], flag: bool) -> Iterator[No
     finally:
         for param in changed:
             param.requires_grad_(not flag)
+
+
+#: What ``"auto"`` gives with demonstrations: the paper's offline-to-online settings
+AUTO_WITH_DEMOS: dict[str, float] = {"cql_alpha": 1.0, "ntk_coef": 0.2, "n_steps": 3}
+#: ... and without: online RL from scratch as SAC does it (no CQL penalty, 1-step returns) with a small beta
+AUTO_WITHOUT_DEMOS: dict[str, float] = {"cql_alpha": 0.0, "ntk_coef": 0.01, "n_steps": 1}
+
+
+def _resolve_auto(
+    cql_alpha: float | str, ntk_coef: float | str, n_steps: int | str, has_demos: bool
+) -> tuple[float, float, int]:
+    """The values of ``cql_alpha``, ``ntk_coef`` and ``n_steps`` in use: as given, or ``"auto"`` from ``has_demos``."""
+    auto = AUTO_WITH_DEMOS if has_demos else AUTO_WITHOUT_DEMOS
+    return (
+        auto["cql_alpha"] if cql_alpha == "auto" else float(cql_alpha),
+        auto["ntk_coef"] if ntk_coef == "auto" else float(ntk_coef),
+        int(auto["n_steps"] if n_steps == "auto" else n_steps),
+    )
+
+
+def _check_auto(**coefficients: float | str) -> None:
+    """Raise a ``ValueError`` naming every coefficient that is neither ``"auto"`` nor a non-negative number."""
+    for name, value in coefficients.items():
+        if isinstance(value, str) and value != "auto":
+            raise ValueError(f"{name} must be a non-negative number or 'auto', got {value!r}")
+    _check_coefficients(**{name: float(value) for name, value in coefficients.items() if value != "auto"})
 
 
 def _check_coefficients(**coefficients: float) -> None:
