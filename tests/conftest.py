@@ -48,3 +48,53 @@ class DictImageEnv(gym.Env):
 @pytest.fixture
 def dict_image_env():
     return DictImageEnv()
+
+
+class ChainEnv(gym.Env):
+    """
+    A chain of ``n_states`` states with a one-hot Box observation and a continuous action: ``action[0] > 0`` moves
+    right, otherwise left (the left end is a wall; further action components are ignored). Reaching the right end
+    gives reward 1 and terminates the episode (``info["is_success"]``); every other step gives 0. Episodes are
+    truncated after ``horizon`` steps.
+    """
+
+    def __init__(self, n_states: int = 6, horizon: int = 12, action_dim: int = 1):
+        super().__init__()
+        self.n_states, self.horizon = n_states, horizon
+        self.observation_space = spaces.Box(0.0, 1.0, (n_states,), dtype=np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, (action_dim,), dtype=np.float32)
+
+    def obs(self, state: int) -> np.ndarray:
+        one_hot = np.zeros(self.n_states, dtype=np.float32)
+        one_hot[state] = 1.0
+        return one_hot
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.state, self.t = 0, 0
+        return self.obs(self.state), {}
+
+    def step(self, action):
+        self.t += 1
+        right = float(np.asarray(action).reshape(-1)[0]) > 0
+        self.state = min(self.state + 1, self.n_states - 1) if right else max(self.state - 1, 0)
+        terminated = self.state == self.n_states - 1
+        truncated = not terminated and self.t >= self.horizon
+        return self.obs(self.state), float(terminated), terminated, truncated, {"is_success": terminated}
+
+
+def chain_demos(env: ChainEnv, n_episodes: int = 1, action: float = 1.0):
+    """Episodes of the demonstrator that always moves right with ``action``: ``n_states - 1`` steps to the goal."""
+    from sb3_simplified_q.common.datasets import DemoDataset, Episode
+
+    n = env.n_states - 1
+    obs = np.stack([env.obs(i) for i in range(n + 1)])
+    episode = Episode(
+        observations={"obs": obs[:-1]},
+        next_observations={"obs": obs[1:]},
+        actions=np.full((n, 1), action, dtype=np.float32),
+        rewards=np.eye(n, dtype=np.float32)[-1],
+        dones=np.eye(n, dtype=bool)[-1],
+        success=True,
+    )
+    return DemoDataset(episodes=[episode] * n_episodes)
