@@ -255,9 +255,11 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
         finally:
             self.n_steps = n_steps
         self._create_aliases()
-        self.batch_norm_stats = get_parameters_by_name(self.critic, ["running_"])
+        # Running statistics: torch's batch norm (running_*) and the critic's batch renormalisation (ra_*)
+        stats_names = ["running_", "ra_mean", "ra_var"]
+        self.batch_norm_stats = get_parameters_by_name(self.critic, stats_names)
         self.batch_norm_stats_target = (
-            get_parameters_by_name(self.critic_target, ["running_"]) if self.critic_target is not None else []
+            get_parameters_by_name(self.critic_target, stats_names) if self.critic_target is not None else []
         )
         if self.target_entropy == "auto":
             self.target_entropy = float(-np.prod(self.action_space.shape).astype(np.float32))  # type: ignore[union-attr]
