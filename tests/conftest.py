@@ -52,15 +52,15 @@ def dict_image_env():
 
 class ChainEnv(gym.Env):
     """
-    A chain of ``n_states`` states with a one-hot Box observation and a continuous action: ``action[0] > 0`` moves
-    right, otherwise left (the left end is a wall; further action components are ignored). Reaching the right end
+    A chain of ``n_states`` states with a one-hot Box observation and a continuous action: ``action[0] > threshold``
+    moves right, otherwise left (the left end is a wall; further action components are ignored). Reaching the right end
     gives reward 1 and terminates the episode (``info["is_success"]``); every other step gives 0. Episodes are
     truncated after ``horizon`` steps.
     """
 
-    def __init__(self, n_states: int = 6, horizon: int = 12, action_dim: int = 1):
+    def __init__(self, n_states: int = 6, horizon: int = 12, action_dim: int = 1, threshold: float = 0.0):
         super().__init__()
-        self.n_states, self.horizon = n_states, horizon
+        self.n_states, self.horizon, self.threshold = n_states, horizon, threshold
         self.observation_space = spaces.Box(0.0, 1.0, (n_states,), dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (action_dim,), dtype=np.float32)
 
@@ -76,7 +76,7 @@ class ChainEnv(gym.Env):
 
     def step(self, action):
         self.t += 1
-        right = float(np.asarray(action).reshape(-1)[0]) > 0
+        right = float(np.asarray(action).reshape(-1)[0]) > self.threshold
         self.state = min(self.state + 1, self.n_states - 1) if right else max(self.state - 1, 0)
         terminated = self.state == self.n_states - 1
         truncated = not terminated and self.t >= self.horizon

@@ -17,6 +17,7 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
 from sb3_simplified_q import BC, SimplifiedQ
 from sb3_simplified_q.common.datasets import DemoDataset, Episode
+from sb3_simplified_q.simplified_q.policies import EnsembleBatchRenorm
 from tests.conftest import ChainEnv, DictImageEnv, chain_demos
 
 OBS_DIM, BATCH, LOG_PROB = 4, 6, -1.3
@@ -572,3 +573,78 @@ def test_bc_loss_and_gradient_on_a_fixed_batch():
             th.testing.assert_close(param.grad, reference.grad, rtol=1e-4, atol=1e-7, msg=name)
             step = -1e-3 * param.grad / (param.grad.abs() + 1e-8)
             th.testing.assert_close(param.data, reference.data + step, rtol=1e-4, atol=1e-6)
+
+
+def test_logged_statistics_are_means_over_the_gradient_steps(monkeypatch):
+    """``train(2)`` logs the mean of the two steps' statistics, and the diagnostics of the last batch."""
+    logs = []
+    for _ in range(2):
+        model = make_model(cql_alpha=0.5, ntk_coef=0.2, seed=4)
+        deterministic_policy(model)
+        batch = fixed_batch(seed=5)
+        model._sample = lambda batch_size, offline, batch=batch: batch
+        logs.append(model)
+    two_steps, one_by_one = logs
+    th.manual_seed(6)  # the same uniform CQL actions in both runs
+    two_steps.train(gradient_steps=2, batch_size=BATCH)
+    th.manual_seed(6)
+    per_step = []
+    for _ in range(2):
+        critic_before = copy.deepcopy(one_by_one.critic)
+        one_by_one.train(gradient_steps=1, batch_size=BATCH)
+        per_step.append(dict(one_by_one.logger.name_to_value))
+    for key in ("critic_loss", "td_loss", "cql_loss", "ntk_loss", "actor_loss", "q_mean"):
+        expected = (per_step[0][f"train/{key}"] + per_step[1][f"train/{key}"]) / 2
+        assert two_steps.logger.name_to_value[f"train/{key}"] == pytest.approx(expected, rel=1e-5), key
+    assert per_step[0]["train/critic_loss"] != pytest.approx(per_step[1]["train/critic_loss"], rel=1e-6)
+    assert two_steps.logger.name_to_value["train/n_updates"] == 2
+    # the diagnostics: the data Q-values and features of the last batch, before its update
+    q_data = q_values(critic_before, batch.observations, batch.actions)
+    phi = critic_before.features(batch.observations, batch.actions)
+    dots = [abs(float(phi[i][r] @ phi[i][c])) for i in range(2) for r in range(BATCH) for c in range(BATCH) if r != c]
+    assert per_step[1]["train/q_mean"] == pytest.approx(q_data.mean().item(), rel=1e-5)
+    assert per_step[1]["train/q_max"] == pytest.approx(q_data.max().item(), rel=1e-5)
+    assert per_step[1]["train/feature_dot_abs_mean"] == pytest.approx(np.mean(dots), rel=1e-5)
+
+
+def test_no_gradient_step_changes_nothing():
+    model = make_model()
+    before = copy.deepcopy(model.policy.state_dict())
+    model.train(gradient_steps=0, batch_size=BATCH)
+    assert model._n_updates == 0
+    assert all(th.equal(value, model.policy.state_dict()[key]) for key, value in before.items())
+    assert "train/q_max" not in model.logger.name_to_value
+
+
+@pytest.mark.parametrize("offline", [True, False])
+def test_offline_and_online_learning_rates(offline, monkeypatch):
+    """The offline phase uses ``learning_rate``, the online phase ``online_learning_rate``, for all three optimisers."""
+    model = make_model(learning_rate=1e-3, online_learning_rate=2e-4, ent_coef="auto_0.5", target_entropy=-1.0)
+    deterministic_policy(model)
+    batch = fixed_batch()
+    model._sample = lambda batch_size, offline: batch
+    model.train(gradient_steps=1, batch_size=BATCH, offline=offline)
+    expected = 1e-3 if offline else 2e-4
+    for optimizer in (model.actor.optimizer, model.critic.optimizer, model.ent_coef_optimizer):
+        assert optimizer.param_groups[0]["lr"] == pytest.approx(expected)
+    assert model.log_ent_coef.item() == pytest.approx(math.log(0.5) - expected, abs=1e-6)
+
+
+def test_batch_renorm_statistics_with_a_target_critic(monkeypatch):
+    """
+    A batch-renormalised critic updates its statistics once per step (the actor's pass uses them frozen), and a
+    target critic takes them over: it is evaluated with the online critic's running statistics.
+    """
+    model = make_model(use_target_network=True, tau=0.25, policy_kwargs=dict(net_arch=[8, 8], critic_norm="batch"))
+    deterministic_policy(model)
+    batch = fixed_batch()
+    model._sample = lambda batch_size, offline: batch
+    norms = [module.norm for module in model.critic.modules() if isinstance(module, EnsembleBatchRenorm)]
+    target_norms = [module.norm for module in model.critic_target.modules() if isinstance(module, EnsembleBatchRenorm)]
+    assert len(norms) == 2
+    model.train(gradient_steps=2, batch_size=BATCH)
+    for norm, target in zip(norms, target_norms):
+        assert norm.steps.item() == 2
+        assert not th.equal(norm.ra_mean, th.zeros_like(norm.ra_mean))
+        th.testing.assert_close(target.ra_mean, norm.ra_mean)
+        th.testing.assert_close(target.ra_var, norm.ra_var)
