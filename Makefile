@@ -2,7 +2,7 @@ PYTHON ?= python
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: install test lint run bench format
+.PHONY: install test lint run bench format mutation
 
 # The pinned CPU build of torch goes first: a bare `torch` requirement would pull a CUDA build.
 install:
@@ -27,3 +27,11 @@ bench:
 	$(PYTHON) scripts/bench_learner.py
 	$(PYTHON) scripts/bench_buffer.py
 	$(PYTHON) scripts/bench_env.py
+
+# Mutation testing of the update, the regularisers, the buffers and BC (docs/testing.md); not part of `make test`.
+# The mutated files, the test subset and the timeouts are in pyproject.toml's [tool.mutmut];
+# MUTANTS selects some of them, e.g. `make mutation MUTANTS='sb3_simplified_q.bc.*'`.
+MUTANTS ?=
+mutation:
+	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(PYTHON) -m mutmut run --max-children 1 $(MUTANTS)
+	$(PYTHON) -m mutmut results
