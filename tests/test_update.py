@@ -72,12 +72,17 @@ def fixed_batch(batch: int = BATCH, seed: int = 0, discount: float = 0.9**3, don
     return ReplayBufferSamples(obs, actions, next_obs, dones, rewards, th.full((batch, 1), discount))
 
 
-def deterministic_policy(model: SimplifiedQ, log_prob: float = LOG_PROB) -> None:
-    """The actor's deterministic action with a constant log-probability, in place of SAC's sampled action."""
+def known_log_prob(obs: th.Tensor) -> th.Tensor:
+    """The log-probability the tests give the policy's actions: ``LOG_PROB + 0.5 * obs[:, 0]`` (one per state)."""
+    return LOG_PROB + 0.5 * obs[:, 0]
+
+
+def deterministic_policy(model: SimplifiedQ) -> None:
+    """The actor's deterministic action with a known log-probability, in place of SAC's sampled action."""
 
     def action_log_prob(obs):
         actions = model.actor(obs, deterministic=True)
-        return actions, th.full((actions.shape[0],), log_prob)
+        return actions, known_log_prob(obs).detach()
 
     model.actor.action_log_prob = action_log_prob
 
@@ -105,7 +110,7 @@ def expected_critic_loss(model, before, batch, ent_coef):
         bootstrap = before["critic_target"] if cfg.use_target_network else critic
         next_q = q_values(bootstrap, batch.next_observations, next_actions).min(dim=0).values
         if not cfg.deterministic_backup:
-            next_q = next_q - ent_coef * LOG_PROB
+            next_q = next_q - ent_coef * known_log_prob(batch.next_observations)
         target = batch.rewards[:, 0] + (1 - batch.dones[:, 0]) * batch.discounts[:, 0] * next_q
     q_data = q_values(critic, batch.observations, batch.actions)
     n_critics, n = q_data.shape
@@ -183,6 +188,7 @@ CASES = {
     "ntk_gram": dict(ntk_coef=0.3, ntk_mode="gram"),
     "ntk_cross": dict(ntk_coef=0.3, ntk_mode="cross"),
     "dr3_target": dict(dr3_coef=0.5, use_target_network=True),
+    "ntk_target": dict(ntk_coef=0.3, use_target_network=True),
     "entropy_backup": dict(deterministic_backup=False, ent_coef=0.2),
     "all_terms": dict(cql_alpha=0.5, ntk_coef=0.2, dr3_coef=0.1, deterministic_backup=False, ent_coef=0.3),
 }
@@ -297,7 +303,7 @@ def test_target_of_one_transition(done, deterministic_backup, use_target_network
     if use_target_network:
         next_q += 1.0
     if not deterministic_backup:
-        next_q -= ent_coef * LOG_PROB
+        next_q -= ent_coef * known_log_prob(batch.next_observations).item()
     expected = 0.5 if done else 0.5 + gamma**n_steps * next_q
     assert read_targets[0] == pytest.approx(expected, abs=1e-5)
     if done:
@@ -319,6 +325,19 @@ def test_discount_comes_from_the_batch(monkeypatch):
     assert abs(targets[gamma]) > 1e-3
 
 
+def test_discount_defaults_to_gamma_without_batch_discounts(monkeypatch):
+    """A batch without ``discounts`` (SB3's own replay buffers) is discounted by gamma."""
+    gamma = 0.8
+    model = make_model(gamma=gamma, n_steps=1, cql_alpha=0.0, ntk_coef=0.0, dr3_coef=0.0, deterministic_backup=True)
+    batch = fixed_batch(batch=1, rewards=[0.25])._replace(discounts=None)
+    before = one_update(model, monkeypatch, batch)
+    q_data = q_values(before["critic"], batch.observations, batch.actions)[0, 0].item()
+    with th.no_grad():
+        next_actions = before["actor"](batch.next_observations, deterministic=True)
+        next_q = q_values(before["critic"], batch.next_observations, next_actions).min().item()
+    assert q_data - model.critic.heads[0].bias.grad.item() == pytest.approx(0.25 + gamma * next_q, abs=1e-5)
+
+
 def test_actor_gradient_and_learned_entropy_coefficient(monkeypatch):
     """
     Actor loss ``mean(alpha log pi - min_i Q_i(s, pi(s)))`` with the critic after its step; with ``ent_coef="auto_0.5"``
@@ -330,13 +349,16 @@ def test_actor_gradient_and_learned_entropy_coefficient(monkeypatch):
     batch = fixed_batch()
     actor_before = one_update(model, monkeypatch, batch)["actor"]
     assert model.logger.name_to_value["train/ent_coef"] == pytest.approx(0.5)
-    # log pi + target entropy = -2.3 < 0: the coefficient decreases
+    # log pi + target entropy < 0 for every state: the coefficient decreases
+    log_prob = known_log_prob(batch.observations)
+    assert (log_prob - 1.0 < 0).all()
     assert model.log_ent_coef.item() == pytest.approx(math.log(0.5) - lr, abs=1e-6)
-    assert model.logger.name_to_value["train/ent_coef_loss"] == pytest.approx(-math.log(0.5) * (LOG_PROB - 1.0), rel=1e-5)
+    expected_ent_loss = -math.log(0.5) * (log_prob - 1.0).mean().item()
+    assert model.logger.name_to_value["train/ent_coef_loss"] == pytest.approx(expected_ent_loss, rel=1e-5)
     # the actor's gradient: the critic after its update, at the actor's own action
     actions = actor_before(batch.observations, deterministic=True)
     q_pi = q_values(model.critic, batch.observations, actions).min(dim=0).values
-    actor_loss = (0.5 * LOG_PROB - q_pi).mean()
+    actor_loss = (0.5 * log_prob - q_pi).mean()
     assert model.logger.name_to_value["train/actor_loss"] == pytest.approx(actor_loss.item(), rel=1e-4)
     actor_loss.backward()
     for (name, param), (_, reference) in zip(model.actor.named_parameters(), actor_before.named_parameters()):
