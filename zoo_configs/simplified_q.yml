@@ -67,11 +67,17 @@ cpu_scale:
     gradient_steps: 20
     ent_coef: auto_0.01           # SAC's initial 1.0 decays too slowly in a short run (exploration P-stops the arm)
     policy_kwargs: "dict(net_arch=dict(pi=[64, 64], qf=[256, 256]), activation_fn=nn.Tanh, critic_activation_fn=nn.ReLU)"
+  # the state mode: the main job's defaults and the learning study's settings (docs/results.md); the actor's BC
+  # term and the fixed entropy coefficient are not the paper's
   VacuumGraspState-v0:
     <<: *vacuum_cpu
-    n_timesteps: 6000             # 100 attempts
-    offline_gradient_steps: 2000
+    n_timesteps: 12000            # 200 attempts at most
+    offline_gradient_steps: 5000
+    online_learning_rate: !!float 3e-4
     batch_size: 256
+    gradient_steps: 60
+    ent_coef: 0.01
+    actor_bc_coef: 0.4
   RobomimicLift-v0: &robomimic_cpu
     <<: *vacuum_cpu
     n_timesteps: 4000
