@@ -134,3 +134,74 @@ def test_cql_ensemble_and_gradients():
 def test_feature_dot_abs_mean_by_hand():
     # |phi_a phi_b^T| = [[1, 0], [1, 2]]: off-diagonal mean (0 + 1) / 2
     assert feature_dot_abs_mean(PHI_A, PHI_B).item() == pytest.approx(0.5)
+
+
+def test_feature_dot_abs_mean_of_an_ensemble_and_of_one_row():
+    # the mean over critics of each critic's off-diagonal mean |dot|, computed by loops
+    phi_a = th.randn(3, 4, 2, generator=th.Generator().manual_seed(0))
+    phi_b = th.randn(3, 4, 2, generator=th.Generator().manual_seed(1))
+    per_critic = [
+        sum(abs(float(phi_a[i, r] @ phi_b[i, c])) for r in range(4) for c in range(4) if r != c) / 12 for i in range(3)
+    ]
+    assert feature_dot_abs_mean(phi_a, phi_b).item() == pytest.approx(sum(per_critic) / 3, rel=1e-5)
+    # one row has no pair: 0, not 0 / 0
+    assert feature_dot_abs_mean(PHI_A[:1], PHI_B[:1]).item() == 0.0
+
+
+@pytest.mark.parametrize("batch, dim", [(4, 3), (3, 5)])  # both ways of computing the off-diagonal sum
+@pytest.mark.parametrize("mode", ["gram", "cross"])
+def test_ntk_ensemble_by_loops(batch, dim, mode):
+    gen = th.Generator().manual_seed(2)
+    phi_a, phi_b = th.randn(2, batch, dim, generator=gen), th.randn(2, batch, dim, generator=gen)
+    expected = 0.0
+    for i in range(2):
+        if mode == "gram":
+            z, n = th.cat([phi_a[i], phi_b[i]]), 2 * batch
+            expected += sum(float(z[r] @ z[c]) ** 2 for r in range(n) for c in range(n) if r != c) / n**2
+        else:
+            pairs = [float(phi_a[i, r] @ phi_b[i, c]) ** 2 for r in range(batch) for c in range(batch) if r != c]
+            expected += sum(pairs) / (batch * (batch - 1))
+    assert ntk_penalty(phi_a, phi_b, mode).item() == pytest.approx(expected, rel=1e-5)
+
+
+def test_dr3_ensemble_by_loops():
+    gen = th.Generator().manual_seed(3)
+    phi, phi_next = th.randn(2, 5, 3, generator=gen), th.randn(2, 5, 3, generator=gen)
+    expected = sum(float(phi[i, b] @ phi_next[i, b]) for i in range(2) for b in range(5)) / 5
+    assert dr3_penalty(phi, phi_next).item() == pytest.approx(expected, rel=1e-5)
+    with pytest.raises(ValueError, match="same shape"):
+        dr3_penalty(phi, phi_next[:, :4])
+
+
+def test_cql_weighted_by_loops_and_the_defaults():
+    """Distances other than 0 and 1 (``||a - a'||**2`` is squared, then negated in the exponent), K=2, two critics."""
+    gen = th.Generator().manual_seed(4)
+    q_sampled = th.randn(2, 2, 3, generator=gen)  # 2 critics, K=2, B=3
+    sampled = th.rand(2, 3, 2, generator=gen) * 2 - 1
+    data_actions = th.rand(3, 2, generator=gen) * 2 - 1
+    q_data = th.randn(2, 3, generator=gen)
+    expected = 0.0
+    for i in range(2):
+        for k in range(2):
+            for b in range(3):
+                distance = sum(float(data_actions[b, d] - sampled[k, b, d]) ** 2 for d in range(2))
+                expected += (1 - math.exp(-distance)) * float(q_sampled[i, k, b]) / 6
+    value = cql_penalty(q_sampled, sampled, q_data, data_actions, mode="weighted")
+    assert value.item() == pytest.approx(expected, rel=1e-5)
+    # the defaults: the weighted form, and log mu = 0 for the others
+    assert cql_penalty(q_sampled, sampled, q_data, data_actions).item() == pytest.approx(expected, rel=1e-5)
+    for mode in ("logsumexp", "robomimic"):
+        default = cql_penalty(q_sampled, sampled, q_data, data_actions, mode=mode)
+        explicit = cql_penalty(q_sampled, sampled, q_data, data_actions, mode=mode, log_density=0.0)
+        assert default.item() == pytest.approx(explicit.item(), rel=1e-6)
+    # log-sum-exp over the K axis (not the batch axis), per critic, minus the data Q-value
+    lse = sum(
+        math.log(sum(math.exp(float(q_sampled[i, k, b])) for k in range(2)) / 2) - float(q_data[i, b])
+        for i in range(2)
+        for b in range(3)
+    )
+    assert cql_penalty(q_sampled, sampled, q_data, data_actions, mode="logsumexp").item() == pytest.approx(lse / 3, rel=1e-5)
+
+
+def test_ntk_penalty_default_mode_is_gram():
+    assert ntk_penalty(PHI_A, PHI_B).item() == pytest.approx(ntk_penalty(PHI_A, PHI_B, mode="gram").item())

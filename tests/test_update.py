@@ -9,6 +9,7 @@ algorithm argument these tests depend on is set explicitly.
 
 import copy
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -48,10 +49,10 @@ UPDATE = dict(
 )
 
 
-def make_model(**kwargs) -> SimplifiedQ:
+def make_model(action_dim: int = 1, **kwargs) -> SimplifiedQ:
     args = {**UPDATE, **kwargs}
     args.setdefault("policy_kwargs", dict(net_arch=[8, 8]))
-    model = SimplifiedQ("MlpPolicy", ChainEnv(n_states=OBS_DIM), **args)
+    model = SimplifiedQ("MlpPolicy", ChainEnv(n_states=OBS_DIM, action_dim=action_dim), **args)
     model.set_logger(_null_logger())
     return model
 
@@ -62,11 +63,11 @@ def _null_logger():
     return configure(None, [""])
 
 
-def fixed_batch(batch: int = BATCH, seed: int = 0, discount: float = 0.9**3, dones=None, rewards=None):
+def fixed_batch(batch: int = BATCH, seed: int = 0, discount: float = 0.9**3, dones=None, rewards=None, action_dim: int = 1):
     gen = th.Generator().manual_seed(seed)
     obs = th.rand(batch, OBS_DIM, generator=gen)
     next_obs = th.rand(batch, OBS_DIM, generator=gen)
-    actions = th.rand(batch, 1, generator=gen) * 2 - 1
+    actions = th.rand(batch, action_dim, generator=gen) * 2 - 1
     rewards = th.rand(batch, 1, generator=gen) if rewards is None else th.as_tensor(rewards).reshape(batch, 1).float()
     dones = th.zeros(batch, 1) if dones is None else th.as_tensor(dones).reshape(batch, 1).float()
     return ReplayBufferSamples(obs, actions, next_obs, dones, rewards, th.full((batch, 1), discount))
@@ -368,6 +369,172 @@ def test_actor_gradient_and_learned_entropy_coefficient(monkeypatch):
     assert all(param.requires_grad for param in model.critic.parameters())
 
 
+def robomimic_penalty(critic, batch, proposals, log_mu):
+    """``sum_i mean_b [log sum_k exp(Q_i(s_b, a'_kb) - log mu_kb) - Q_i(s_b, a_b)]`` by explicit loops."""
+    q_data = q_values(critic, batch.observations, batch.actions)
+    q_proposed = [q_values(critic, batch.observations, proposals[k]) for k in range(len(proposals))]
+    n_critics, n = q_data.shape
+    total = 0.0
+    for i in range(n_critics):
+        for b in range(n):
+            integral = sum(th.exp(q_proposed[k][i, b] - log_mu[k, b]) for k in range(len(proposals)))
+            total = total + (th.log(integral) - q_data[i, b]) / n
+    return total
+
+
+@pytest.mark.parametrize("action_dim", [1, 2])
+def test_robomimic_cql_with_policy_proposals_and_its_multiplier(action_dim, monkeypatch):
+    """
+    ``cql_mode="robomimic"``: K uniform actions (``log mu = -d log 2``), K of ``pi(s)`` and K of ``pi(s_n)`` with their
+    own log-probabilities, a log-sum-exp without ``-log K``; the Lagrange multiplier (0.5 here) scales the term and
+    takes one step from the penalty per critic (the sum over the two critics halved, without gradient).
+    """
+    alpha, k, weight_lr, ent_coef = 0.7, 2, 1e-3, 0.2
+    model = make_model(
+        action_dim=action_dim,
+        cql_alpha=alpha,
+        cql_mode="robomimic",
+        cql_n_actions=k,
+        cql_target_gap=0.0,
+        cql_weight_lr=weight_lr,
+        ntk_coef=0.0,
+        dr3_coef=0.0,
+        ent_coef=ent_coef,
+        deterministic_backup=True,
+        use_target_network=False,
+    )
+    with th.no_grad():
+        model.log_cql_weight.fill_(math.log(0.5))
+    batch = fixed_batch(action_dim=action_dim, dones=[0, 1, 0, 0, 1, 0])
+    gen = th.Generator().manual_seed(7)
+    policy_actions = th.rand(2 * k, BATCH, action_dim, generator=gen) * 2 - 1
+    policy_log_prob = th.rand(2 * k, BATCH, generator=gen) * 3 - 2
+
+    def sample_policy(observations, next_observations):
+        assert observations is batch.observations and next_observations is batch.next_observations
+        return policy_actions, policy_log_prob
+
+    penalties = []
+    update_cql_weight = model._update_cql_weight
+
+    def recording_update(penalty_per_critic):
+        penalties.append(penalty_per_critic)
+        return update_cql_weight(penalty_per_critic)
+
+    model._sample_policy = sample_policy
+    model._update_cql_weight = recording_update
+    before = one_update(model, monkeypatch, batch, n_uniform=k)
+    proposals = th.cat([before["uniform_actions"], policy_actions])
+    log_mu = th.cat([th.full((k, BATCH), -action_dim * math.log(2.0)), policy_log_prob])
+    cql = robomimic_penalty(before["critic"], batch, proposals, log_mu)
+    td_only = SimpleNamespace(use_target_network=False, deterministic_backup=True, cql_alpha=0.0, ntk_coef=0.0, dr3_coef=0.0)
+    td = expected_critic_loss(td_only, before, batch, ent_coef)[0]
+    loss = td + 0.5 * alpha * cql
+    values = model.logger.name_to_value
+    assert values["train/cql_loss"] == pytest.approx(cql.item(), rel=1e-4)
+    assert values["train/td_loss"] == pytest.approx(td.item(), rel=1e-4)
+    assert values["train/critic_loss"] == pytest.approx(loss.item(), rel=1e-4)
+    assert values["train/cql_weight"] == pytest.approx(0.5)
+    assert len(penalties) == 1 and not penalties[0].requires_grad
+    assert penalties[0].item() == pytest.approx(cql.item() / 2, rel=1e-4)
+    # Adam's first step on log(weight): +lr while alpha * penalty per critic is above the gap (0)
+    expected_log_weight = math.log(0.5) + math.copysign(weight_lr, alpha * cql.item() / 2)
+    assert model.log_cql_weight.item() == pytest.approx(expected_log_weight, abs=1e-6)
+    assert_gradient_matches(model, before["critic"], loss)
+
+
+@pytest.mark.parametrize("n_demo", [4, 1, 0])
+def test_actor_bc_term_on_a_fixed_batch(n_demo, monkeypatch):
+    """
+    ``actor_bc_coef``: the actor loss gains ``coef * mean|min_i Q_i(s, pi(s))| (no gradient) * mean_b sum_d (pi(s_b) -
+    a_b)**2`` over the first ``last_demo_count`` rows of the batch (the demo rows; none: no term).
+    """
+    coef, ent_coef = 0.4, 0.2
+    model = make_model(
+        action_dim=2,
+        actor_bc_coef=coef,
+        ent_coef=ent_coef,
+        cql_alpha=0.0,
+        ntk_coef=0.0,
+        dr3_coef=0.0,
+        deterministic_backup=True,
+        use_target_network=False,
+    )
+    batch = fixed_batch(action_dim=2)
+    model.replay_buffer.last_demo_count = n_demo
+    actor_before = one_update(model, monkeypatch, batch)["actor"]
+    actions = actor_before(batch.observations, deterministic=True)
+    q_pi = q_values(model.critic, batch.observations, actions).min(dim=0).values
+    rl_loss = (ent_coef * known_log_prob(batch.observations) - q_pi).mean()
+    bc = sum(((actions[b] - batch.actions[b]) ** 2).sum() for b in range(n_demo)) / max(n_demo, 1)
+    actor_loss = rl_loss + coef * q_pi.abs().mean().detach() * bc
+    values = model.logger.name_to_value
+    assert values["train/actor_bc_loss"] == pytest.approx(float(bc), rel=1e-5, abs=1e-8)
+    assert values["train/actor_loss"] == pytest.approx(actor_loss.item(), rel=1e-4)
+    if n_demo:
+        assert float(bc) > 0.05 and abs(actor_loss.item() - rl_loss.item()) > 1e-3
+    actor_loss.backward()
+    for (name, param), (_, reference) in zip(model.actor.named_parameters(), actor_before.named_parameters()):
+        if reference.grad is not None:
+            th.testing.assert_close(param.grad, reference.grad, rtol=1e-4, atol=1e-7, msg=name)
+
+
+#: The pieces of the critic's one joint forward pass: (arguments, pieces); a batch-renormalised critic normalises over them
+PIECES = {
+    "joint_td": (dict(use_target_network=False), ("data", "next")),
+    "target_td": (dict(use_target_network=True), ("data",)),
+    "target_cql": (dict(use_target_network=True, cql_alpha=0.5), ("data", "uniform")),
+    "joint_ntk_robomimic_mode": (dict(ntk_coef=0.3, cql_mode="robomimic"), ("data", "uniform", "next")),
+}
+
+
+@pytest.mark.parametrize("case", list(PIECES))
+def test_batch_renorm_critic_normalises_over_the_pieces_it_needs(case, monkeypatch):
+    """
+    The joint forward holds the data pairs, the uniform actions only for CQL or NTK (the policy's proposals only for
+    ``cql_mode="robomimic"`` with CQL) and the next pairs only without target network or for NTK/DR3: with batch
+    renormalisation an extra piece changes the data Q-values (logged as ``q_mean``).
+    """
+    kwargs, pieces = PIECES[case]
+    args = dict(cql_alpha=0.0, cql_mode="weighted", ntk_coef=0.0, dr3_coef=0.0, use_target_network=False)
+    model = make_model(**{**args, **kwargs}, policy_kwargs=dict(net_arch=[8, 8], critic_norm="batch"))
+    batch = fixed_batch()
+    before = one_update(model, monkeypatch, batch)
+    critic = before["critic"]
+    critic.set_training_mode(True)
+    with th.no_grad():
+        next_actions = before["actor"](batch.next_observations, deterministic=True)
+    by_name = {
+        "data": (batch.observations, batch.actions),
+        "uniform": (batch.observations, before["uniform_actions"][0]),
+        "next": (batch.next_observations, next_actions),
+    }
+
+    def q_mean(names):
+        reference = copy.deepcopy(critic)
+        obs = th.cat([by_name[name][0] for name in names])
+        actions = th.cat([by_name[name][1] for name in names])
+        with th.no_grad():
+            return q_values(reference, obs, actions)[:, :BATCH].mean().item()
+
+    expected = q_mean(pieces)
+    assert model.logger.name_to_value["train/q_mean"] == pytest.approx(expected, rel=1e-4, abs=1e-6)
+    for other in (("data",), ("data", "next"), ("data", "uniform"), ("data", "uniform", "next")):
+        if other != pieces:  # not vacuous: the normalisation tells the pieces apart
+            assert abs(q_mean(other) - expected) > 1e-4, other
+
+
+def test_sb3_replay_buffer_without_bc_term(monkeypatch):
+    """SB3's own replay buffer (no demo store, no ``last_demo_count``) trains without the actor's BC term."""
+    from stable_baselines3.common.buffers import ReplayBuffer
+
+    model = make_model(replay_buffer_class=ReplayBuffer, actor_bc_coef=0.0, n_steps=1, cql_alpha=0.0, ntk_coef=0.0)
+    assert not hasattr(model.replay_buffer, "last_demo_count")
+    batch = fixed_batch()._replace(discounts=None)
+    one_update(model, monkeypatch, batch)
+    assert model._n_updates == 1 and "train/actor_bc_loss" not in model.logger.name_to_value
+
+
 def test_critic_step_is_adams_first_step(monkeypatch):
     """The critic's parameters move by Adam's first step ``-lr * g / (|g| + eps)`` from the gradient of the loss."""
     lr = 1e-3
@@ -397,6 +564,7 @@ def test_target_critic_polyak_every_interval(monkeypatch):
                 assert th.equal(target.data, before)
     assert model._n_updates == 4
     assert model.logger.name_to_value["train/n_updates"] == 4
+    assert model.logger.name_to_excluded["train/n_updates"] == ("tensorboard",)
 
 
 def test_cql_pushes_far_actions_down_on_zero_reward_demos():
