@@ -238,6 +238,26 @@ def test_symmetric_sampling_ratio(demo_ratio):
     assert np.all(buffer.sample(128, offline=True).observations["vec"][:, 1].numpy() == 1.0)
 
 
+def test_proportional_sampling_is_uniform_over_both_stores():
+    rng = np.random.default_rng(13)
+    np.random.seed(13)
+    buffer = make_buffer(True, 500, demo_ratio="proportional", self_imitation=False)
+    buffer.add_demos(make_demo_dataset(rng, 20, True)[0])
+    recorder = Recorder(buffer, 1, True, rng)
+    for _ in range(300):
+        recorder.step()
+    n_demo, n_online = buffer.demo_size(), buffer.online_size()
+    assert n_demo > 0 and n_online > 0
+    fraction = n_demo / (n_demo + n_online)
+    batch_size, n_batches = 256, 50
+    counts = np.array([buffer.sample(batch_size).observations["vec"][:, 1].sum().item() for _ in range(n_batches)])
+    # the demo share follows the stores' sizes (here far from the symmetric 0.5)
+    assert abs(fraction - 0.5) > 0.2
+    assert np.all((counts >= np.floor(batch_size * fraction)) & (counts <= np.ceil(batch_size * fraction)))
+    with pytest.raises(ValueError, match="proportional"):
+        make_buffer(True, 500, demo_ratio="uniform")
+
+
 def test_only_online_when_demo_store_empty():
     rng = np.random.default_rng(4)
     buffer = make_buffer(True, 500, demo_ratio=0.5)

@@ -224,7 +224,7 @@ class _DemoBufferMixin:
         handle_timeout_termination: bool,
         n_steps: int,
         gamma: float,
-        demo_ratio: float,
+        demo_ratio: float | str,
         self_imitation: bool,
         augment_offline: bool,
         augment_online: bool,
@@ -233,7 +233,10 @@ class _DemoBufferMixin:
         # optimize_memory_usage is accepted for SB3 compatibility: these buffers always store each observation once
         if not isinstance(self.action_space, spaces.Box):
             raise ValueError(f"Demo replay buffers need a Box action space, got {self.action_space}")
-        if not 0.0 <= demo_ratio <= 1.0:
+        if isinstance(demo_ratio, str):
+            if demo_ratio != "proportional":
+                raise ValueError(f"demo_ratio must be a float in [0, 1] or 'proportional', got {demo_ratio!r}")
+        elif not 0.0 <= demo_ratio <= 1.0:
             raise ValueError(f"demo_ratio must be in [0, 1], got {demo_ratio}")
         if n_steps < 1:
             raise ValueError(f"n_steps must be at least 1, got {n_steps}")
@@ -411,7 +414,10 @@ class _DemoBufferMixin:
             return batch_size
         if self.demo_size() == 0:
             return 0
-        expected = batch_size * self.demo_ratio
+        if self.demo_ratio == "proportional":  # uniform over the union of both stores (no symmetric sampling)
+            expected = batch_size * self.demo_size() / (self.demo_size() + self.online_size())
+        else:
+            expected = batch_size * self.demo_ratio
         return int(expected) + int(np.random.random() < expected - int(expected))
 
     def _sample_dict(
@@ -473,7 +479,8 @@ class DemoReplayBuffer(_DemoBufferMixin, ReplayBuffer):
         termination, as SB3 does
     :param n_steps: Number of steps of the returns
     :param gamma: Discount factor of the returns
-    :param demo_ratio: Fraction of each batch sampled from the demo store
+    :param demo_ratio: Fraction of each batch sampled from the demo store; ``"proportional"`` samples uniformly from
+        the union of both stores instead (the paper's "w/o symmetric sampling" ablation)
     :param self_imitation: Append successful online episodes (``info["is_success"]``) to the demo store
     :param augment_offline: Random-shift image observations in batches sampled with ``offline=True``
     :param augment_online: Random-shift image observations in the other batches
@@ -492,7 +499,7 @@ class DemoReplayBuffer(_DemoBufferMixin, ReplayBuffer):
         *,
         n_steps: int = 3,
         gamma: float = 0.99,
-        demo_ratio: float = 0.5,
+        demo_ratio: float | str = 0.5,
         self_imitation: bool = True,
         augment_offline: bool = True,
         augment_online: bool = False,
@@ -566,7 +573,7 @@ class DictDemoReplayBuffer(_DemoBufferMixin, DictReplayBuffer):
         *,
         n_steps: int = 3,
         gamma: float = 0.99,
-        demo_ratio: float = 0.5,
+        demo_ratio: float | str = 0.5,
         self_imitation: bool = True,
         augment_offline: bool = True,
         augment_online: bool = False,
