@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import os
+import time
 from collections import deque
 from dataclasses import dataclass
 from typing import Any
@@ -175,6 +176,8 @@ class VacuumGraspEnv(gym.Env):
     :param image_size: Side of the square wrist image
     :param seal_tolerance: Tilt in degrees between the cup and the item's face at which the seal is lost
         (it is full below a third of it)
+    :param realtime: Make each ``step`` take ``CONTROL_DT`` (0.1 s) of wall time, as the real robot's 10 Hz loop:
+        the step sleeps for what the simulation leaves of it (to test asynchronous learning without a robot)
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -190,6 +193,7 @@ class VacuumGraspEnv(gym.Env):
         reset_item: str = "random",
         image_size: int = 64,
         seal_tolerance: float = 30.0,
+        realtime: bool = False,
     ) -> None:
         _check_choice("obs_mode", obs_mode, OBS_MODES)
         _check_choice("item_type", item_type, tuple(ITEM_TYPES))
@@ -214,6 +218,7 @@ class VacuumGraspEnv(gym.Env):
         self.reset_item = reset_item
         self.image_size = int(image_size)
         self.seal_tolerance = np.deg2rad(seal_tolerance)
+        self.realtime = bool(realtime)
 
         self.model = self._build_model()
         self.data = mujoco.MjData(self.model)
@@ -424,6 +429,7 @@ class VacuumGraspEnv(gym.Env):
         return bool(np.all(np.abs(pos[:2] - BIN_CENTER) < BIN_INNER_HALF) and pos[2] < BIN_WALL_TOP)
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict]:
+        start = time.perf_counter()
         action = np.clip(validate_action(action, self.action_space, "VacuumGrasp-v0"), -1.0, 1.0)
         twist = np.concatenate([action[:3] * MAX_LINEAR_SPEED, action[3:6] * MAX_ANGULAR_SPEED])
         self._vacuum_on = bool(action[6] > 0.0)
@@ -444,7 +450,10 @@ class VacuumGraspEnv(gym.Env):
         reason = self._p_stop_reason(max_force)
         success = not reason and self._held(seals)
         self._last_success = success
-        return self._get_obs(), float(success), bool(reason), False, self._info(success, reason, max_force, seals)
+        result = self._get_obs(), float(success), bool(reason), False, self._info(success, reason, max_force, seals)
+        if self.realtime:  # the rest of the 10 Hz control period
+            time.sleep(max(0.0, CONTROL_DT - (time.perf_counter() - start)))
+        return result
 
     def _joint_velocity(self, twist: np.ndarray) -> np.ndarray:
         """Damped least-squares inverse kinematics, scaled down uniformly to respect the joint speed limits."""

@@ -19,6 +19,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.utils import FloatSchedule, get_parameters_by_name, polyak_update
 from stable_baselines3.sac.policies import Actor
 
+from sb3_simplified_q.common.async_learning import AsyncLearningMixin
 from sb3_simplified_q.common.offline import DemoSource, OfflinePhaseMixin, demo_paths
 from sb3_simplified_q.common.regularizers import (
     CQL_MODES,
@@ -34,7 +35,7 @@ from sb3_simplified_q.simplified_q.policies import CnnPolicy, FeatureCritic, Mlp
 SelfSimplifiedQ = TypeVar("SelfSimplifiedQ", bound="SimplifiedQ")
 
 
-class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
+class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
     """
     Simplified Q (Offline-to-online Reinforcement Learning for Image-based Grasping with Scarce
     Demonstrations, ICLR 2025): conservative Q-learning on a soft actor-critic, N-step returns, no
@@ -109,6 +110,14 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
     :param demo_key_map: Renames dataset observation keys to the env's keys (``{"dataset_key": "env_key"}``)
     :param offline_gradient_steps: Gradient steps of the offline phase that the first ``learn()`` runs first
     :param online_learning_rate: Learning rate of the online phase (default: ``learning_rate``)
+    :param async_learning: Act and learn at the same time (the paper's future work): ``learn()`` steps the env in the
+        calling thread with the newest published actor weights while a learner thread trains from the replay buffer
+        (see ``sb3_simplified_q.common.async_learning``); the offline phase stays serial
+    :param async_utd: Most gradient steps per env step collected in asynchronous mode (1.0: as ``gradient_steps=-1``,
+        the paper's 60 updates per 60-step attempt); the learner finishes the steps it owes before ``learn()`` returns
+    :param async_max_lag: Before each rollout the actor waits until the learner is at most this many updates behind
+        ``async_utd`` (``None``: never wait; e.g. 60 keeps the policy at most one attempt behind the serial schedule)
+    :param async_publish_interval: Updates between two copies of the learner's actor weights to the acting policy
     :param use_sde: Whether to use generalized State Dependent Exploration (gSDE)
     :param sde_sample_freq: Sample a new noise matrix every n steps when using gSDE
     :param use_sde_at_warmup: Whether to use gSDE instead of uniform sampling during the warm up phase
@@ -169,6 +178,10 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
         demo_key_map: dict[str, str] | None = None,
         offline_gradient_steps: int = 0,
         online_learning_rate: float | Schedule | None = None,
+        async_learning: bool = False,
+        async_utd: float = 1.0,
+        async_max_lag: int | None = None,
+        async_publish_interval: int = 60,
         use_sde: bool = False,
         sde_sample_freq: int = -1,
         use_sde_at_warmup: bool = False,
@@ -199,6 +212,14 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
         _check_coefficients(actor_bc_coef=actor_bc_coef, cql_weight_lr=cql_weight_lr)
         if offline_gradient_steps < 0:
             raise ValueError(f"offline_gradient_steps must be non-negative, got {offline_gradient_steps}")
+        if async_learning and use_sde:
+            raise ValueError("async_learning does not support use_sde (the actor's noise would be the learner's)")
+        if not async_utd > 0:
+            raise ValueError(f"async_utd must be positive, got {async_utd}")
+        if async_max_lag is not None and async_max_lag < 0:
+            raise ValueError(f"async_max_lag must be non-negative or None, got {async_max_lag}")
+        if async_publish_interval < 1:
+            raise ValueError(f"async_publish_interval must be at least 1, got {async_publish_interval}")
         super().__init__(
             policy,
             env,
@@ -256,6 +277,10 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
         self.demo_key_map = demo_key_map
         self.offline_gradient_steps = offline_gradient_steps
         self.online_learning_rate = online_learning_rate
+        self.async_learning = async_learning
+        self.async_utd = float(async_utd)
+        self.async_max_lag = async_max_lag
+        self.async_publish_interval = async_publish_interval
         self._offline_steps_done = 0
         self.policy_kwargs = {**self.policy_kwargs}
         self.policy_kwargs.setdefault("use_target_network", use_target_network)
@@ -622,8 +647,9 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
             self._configure_offline_logger(tb_log_name)
             self.learn_offline(remaining_offline, callback=callback, log_interval=1000, progress_bar=progress_bar)
             self._custom_logger = True  # offline and online phases log to the same run
+        learn_online = self._learn_async if self.async_learning else super().learn
         try:
-            return super().learn(
+            return learn_online(
                 total_timesteps=total_timesteps,
                 callback=callback,
                 log_interval=log_interval,
@@ -642,6 +668,7 @@ class SimplifiedQ(OfflinePhaseMixin, OffPolicyAlgorithm):
             "critic_target",
             "_demo_dataset",
             "_critic_head_parameters",
+            "_async_runner",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
