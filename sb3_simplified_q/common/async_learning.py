@@ -72,7 +72,7 @@ class AsyncRunner:
         return self.updates0 + int(self._owed() + 1e-9)
 
     def debt(self) -> float:
-        """:return: Updates allowed by the UTD bound and not done yet (saved with the model, so that a resumed run does them)"""
+        """:return: Updates the UTD bound allows and not done yet (saved with the model: a resumed run does them)"""
         return max(0.0, self._owed() - (int(self.model._n_updates) - self.updates0))
 
     # ------------------------------------------------------------------------------------------------ learner

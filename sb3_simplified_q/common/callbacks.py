@@ -234,7 +234,7 @@ class CriticDiagnosticsCallback(BaseCallback):
             if self.policy_pairs and getattr(self.model.replay_buffer, "demo_size", lambda: 0)() > 0:
                 self.last_policy = self._policy_diagnostics()
                 for key, value in self.last_policy.items():
-                    for name, entry in (enumerate(value) if np.ndim(value) else [(None, value)]):
+                    for name, entry in enumerate(value) if np.ndim(value) else [(None, value)]:
                         self.logger.record(f"diag/{key}" if name is None else f"diag/{key}_{name}", float(entry))
         return True
 

@@ -23,9 +23,7 @@ def validate_action(action: Any, action_space: spaces.Box, env_name: str) -> np.
     except (TypeError, ValueError) as error:
         raise ValueError(f"{env_name}.step: the action is not an array of numbers ({error}): {action!r}") from None
     if array.shape != action_space.shape:
-        raise ValueError(
-            f"{env_name}.step: the action has shape {array.shape}, the action space expects {action_space.shape}"
-        )
+        raise ValueError(f"{env_name}.step: the action has shape {array.shape}, the action space expects {action_space.shape}")
     bad = ~np.isfinite(array)
     if bad.any():
         raise ValueError(
