@@ -48,10 +48,17 @@ from sb3_simplified_q.common.callbacks import (
     resume_from,
 )
 from sb3_simplified_q.common.diagnostics import sample_state_actions
-from sb3_simplified_q.common.plotting import diagnostic_figures, learning_curves_from_logs, plot_evaluations
+from sb3_simplified_q.common.plotting import (
+    diagnostic_figures,
+    learning_curves_from_logs,
+    plot_evaluations,
+    plot_training_diagnostics,
+)
 from sb3_simplified_q.envs import ensure_demos
 
 EPISODE_STEPS = 60
+#: The grasping env's action dimensions (linear and angular tool velocity, vacuum)
+DIMS = ["vx", "vy", "vz", "wx", "wy", "wz", "vacuum"]
 #: Evaluation attempt k is reset with EVAL_SEED + k: seeds the training attempts do not use
 EVAL_SEED = 1_000_000
 #: Observation mode -> registered env id and its keyword arguments
@@ -102,6 +109,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--eval-episodes", type=int, default=50, help="Attempts of each held-out evaluation")
     parser.add_argument("--eval-every", type=int, default=50, help="Online attempts between two evaluations (0: none)")
     parser.add_argument("--seed", type=int, default=0, help="Seed of the run")
+    parser.add_argument("--diag-freq", type=int, default=250, help="Training steps between two diag/ measurements")
     parser.add_argument("--checkpoint-freq", type=int, default=600, help="Training steps between two checkpoints")
     parser.add_argument("--resume", action="store_true", help="Continue from the newest checkpoint in --out")
     parser.add_argument("--threads", type=int, default=1, help="PyTorch threads (1 is fastest on a shared machine)")
@@ -150,7 +158,7 @@ def train(args: argparse.Namespace, out: str) -> tuple[SimplifiedQ, dict[str, fl
     callbacks = [
         held_out,
         EpisodeLogCallback(os.path.join(out, "episodes.csv")),
-        CriticDiagnosticsCallback(freq=250, n_pairs=256),
+        CriticDiagnosticsCallback(freq=args.diag_freq, n_pairs=256),
         AtomicCheckpointCallback(args.checkpoint_freq, checkpoints),
     ]
     if not args.no_progress:
@@ -175,6 +183,7 @@ def train(args: argparse.Namespace, out: str) -> tuple[SimplifiedQ, dict[str, fl
         # at most 60 steps an attempt: the callback stops after args.episodes attempts (a P-stop shortens one)
         remaining = (args.episodes - model._episode_num) * EPISODE_STEPS
         model.learn(remaining, callback=callbacks, reset_num_timesteps=not resumed)
+        model.logger.dump(step=model.num_timesteps)  # what was recorded since the last dump (the last attempts)
     times["online_s"] = time.time() - start
     model.save(os.path.join(out, "model.zip"))
     start = time.time()
@@ -188,12 +197,15 @@ def train(args: argparse.Namespace, out: str) -> tuple[SimplifiedQ, dict[str, fl
 def figures(model: SimplifiedQ, out: str, evaluations: list[dict[str, Any]]) -> list[str]:
     """
     The learning curves (training attempts per block of 10, and the held-out evaluations from the offline phase on)
-    and, on 512 stored state-action pairs, the diagnostics after the offline and online phases.
+    the ``diag/`` entries over training, and, on 512 stored state-action pairs, the diagnostics after the offline and
+    online phases.
     """
     rows = read_episode_log(os.path.join(out, "episodes.csv"))
     block = 10 if len(rows) >= 10 else 1  # the paper's rate per 10 episodes, unless the run is shorter
     paths = [learning_curves_from_logs({"Simplified Q": [rows]}, os.path.join(out, "learning_curve.png"), block)]
     paths.append(plot_evaluations(evaluations, os.path.join(out, "eval_curve.png")))
+    diagnostics_png = os.path.join(out, "training_diagnostics.png")
+    paths.append(plot_training_diagnostics(os.path.join(out, "progress.csv"), diagnostics_png, DIMS))
     observations, actions = sample_state_actions(model.replay_buffer, n=512, seed=0)
     offline_model = SimplifiedQ.load(os.path.join(out, "model_offline.zip"), device=model.device)
     models = {"after offline": offline_model, "after online": model}

@@ -9,12 +9,12 @@ from sb3_simplified_q.simplified_q.policies import EnsembleLinear
 LOSSES = ("critic_loss", "td_loss", "cql_loss", "ntk_loss", "actor_loss", "q_mean")
 
 
-def model(mixed_precision, **kwargs) -> SimplifiedQ:
+def model(mixed_precision, qf=None, **kwargs) -> SimplifiedQ:
     sq = SimplifiedQ(
         "MlpPolicy",
         "Pendulum-v1",
         batch_size=128,
-        policy_kwargs=dict(net_arch=dict(pi=[64, 64], qf=[256, 256]), mixed_precision=mixed_precision),
+        policy_kwargs=dict(net_arch=dict(pi=[64, 64], qf=qf or [256, 256]), mixed_precision=mixed_precision),
         seed=0,
         **kwargs,
     )
@@ -38,8 +38,12 @@ def losses_of_one_step(sq: SimplifiedQ) -> dict[str, float]:
     return {key: sq.logger.name_to_value[f"train/{key}"] for key in LOSSES}
 
 
-def test_bf16_losses_close_to_fp32():
-    fp32, bf16 = model(None), model("bf16")
+@pytest.mark.parametrize("kwargs", [{}, {"cql_alpha": 1.0, "ntk_coef": 0.2, "policy_kwargs_qf": [64, 64]}])
+def test_bf16_losses_close_to_fp32(kwargs):
+    # (the second case: narrow features under a 256-row Gram, the d x d form of the NTK products, in bfloat16)
+    kwargs = dict(kwargs)
+    qf = kwargs.pop("policy_kwargs_qf", None)
+    fp32, bf16 = model(None, qf=qf, **kwargs), model("bf16", qf=qf, **kwargs)
     bf16.policy.load_state_dict(fp32.policy.state_dict())  # the same parameters: only the arithmetic differs
     fill(fp32)
     bf16.replay_buffer = fp32.replay_buffer

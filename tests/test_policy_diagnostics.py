@@ -71,3 +71,22 @@ def test_policy_diagnostics_without_critic():
     out = policy_diagnostics(model, th.zeros(2, 4), th.ones(2, 2))
     np.testing.assert_allclose(out["action_error"], [1.0, 1.0])
     assert "grad_alignment" not in out and "ent_coef" not in out
+
+
+def test_training_diagnostics_figure_from_progress_csv(tmp_path):
+    from sb3_simplified_q.common.plotting import plot_training_diagnostics, read_progress
+
+    csv = tmp_path / "progress.csv"
+    header = "offline/gradient_steps,time/total_timesteps,diag/grad_alignment_0,diag/grad_alignment_1,"
+    header += "diag/action_error_0,diag/action_error_1,diag/q_data,diag/q_pi,diag/q_uniform,diag/ent_coef"
+    rows = ["250,,0.5,0.6,0.2,0.1,3,2,-1,0.01", "500,,0.4,0.6,0.1,0.1,4,3,-2,0.01", ",60,0.5,0.5,0.1,0.05,5,4,-3,0.02"]
+    csv.write_text("\n".join([header, *rows]) + "\n")
+    columns = read_progress(str(csv))
+    # offline rows at their gradient steps, online rows after the last of them
+    assert columns["progress"].tolist() == [250.0, 500.0, 560.0]
+    assert np.isnan(columns["time/total_timesteps"][0]) and columns["diag/q_uniform"][2] == -3.0
+    path = plot_training_diagnostics(str(csv), str(tmp_path / "diag.png"), ["x", "y"])
+    assert (tmp_path / "diag.png").stat().st_size > 10_000 and path.endswith("diag.png")
+    csv.write_text("time/total_timesteps,train/q_mean\n60,1.0\n")
+    with pytest.raises(ValueError, match="no diag/ entries"):
+        plot_training_diagnostics(str(csv), str(tmp_path / "none.png"))

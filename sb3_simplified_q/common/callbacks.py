@@ -17,6 +17,7 @@ import shutil
 import tempfile
 import time
 from collections import deque
+from contextlib import nullcontext
 from typing import Any
 
 import numpy as np
@@ -227,16 +228,20 @@ class CriticDiagnosticsCallback(BaseCallback):
     def _on_step(self) -> bool:
         critic = getattr(self.model, "critic", None)
         if self.n_calls % self.freq == 0 and critic is not None and self.model.replay_buffer.size() > 0:
-            observations, actions = sample_state_actions(self.model.replay_buffer, self.n_pairs, seed=self.seed)
-            self.last = critic_diagnostics(critic, observations, actions, gamma=self.model.gamma)
-            for key, value in self.last.items():
-                self.logger.record(f"diagnostics/{key}", value)
-            if self.policy_pairs and getattr(self.model.replay_buffer, "demo_size", lambda: 0)() > 0:
-                self.last_policy = self._policy_diagnostics()
-                for key, value in self.last_policy.items():
-                    for name, entry in enumerate(value) if np.ndim(value) else [(None, value)]:
-                        self.logger.record(f"diag/{key}" if name is None else f"diag/{key}_{name}", float(entry))
+            with getattr(self.model, "learner_paused", nullcontext)():  # an asynchronous learner waits meanwhile
+                self._measure(critic)
         return True
+
+    def _measure(self, critic: Any) -> None:
+        observations, actions = sample_state_actions(self.model.replay_buffer, self.n_pairs, seed=self.seed)
+        self.last = critic_diagnostics(critic, observations, actions, gamma=self.model.gamma)
+        for key, value in self.last.items():
+            self.logger.record(f"diagnostics/{key}", value)
+        if self.policy_pairs and getattr(self.model.replay_buffer, "demo_size", lambda: 0)() > 0:
+            self.last_policy = self._policy_diagnostics()
+            for key, value in self.last_policy.items():
+                for name, entry in enumerate(value) if np.ndim(value) else [(None, value)]:
+                    self.logger.record(f"diag/{key}" if name is None else f"diag/{key}_{name}", float(entry))
 
     def _policy_diagnostics(self) -> dict[str, Any]:
         observations, actions = sample_state_actions(self.model.replay_buffer, self.policy_pairs, seed=self.seed, offline=True)

@@ -183,6 +183,89 @@ def learning_curves_from_logs(
     return plot_learning_curves(curves["success"], curves["p_stop"], path, block)
 
 
+def read_progress(path: str) -> dict[str, np.ndarray]:
+    """
+    Columns of an SB3 ``progress.csv`` as float arrays (NaN where a row has no value), with ``"progress"`` added:
+    offline gradient steps, then the last of them plus the env steps online (the x axis of a two-phase run).
+
+    :param path: The CSV file
+    :return: Column name -> values
+    """
+    import csv
+
+    with open(path, newline="") as file:
+        rows = list(csv.DictReader(file))
+    if not rows:
+        raise ValueError(f"{path}: no logged row")
+    columns = {key: np.array([_to_float(row.get(key)) for row in rows]) for key in rows[0]}
+    offline = columns.get("offline/gradient_steps", np.full(len(rows), np.nan))
+    online = columns.get("time/total_timesteps", np.full(len(rows), np.nan))
+    offline_end = float(np.nanmax(offline)) if np.any(np.isfinite(offline)) else 0.0
+    last = 0.0
+    progress = np.empty(len(rows))
+    for i, (off, on) in enumerate(zip(offline, online)):
+        last = on + offline_end if np.isfinite(on) else (off if np.isfinite(off) else last)
+        progress[i] = last
+    columns["progress"] = progress
+    return columns
+
+
+def _to_float(value: str | None) -> float:
+    try:
+        return float(value) if value not in (None, "") else np.nan
+    except ValueError:
+        return np.nan
+
+
+def plot_training_diagnostics(progress_csv: str, path: str, dim_names: list[str] | None = None) -> str:
+    """
+    The ``diag/`` entries that ``CriticDiagnosticsCallback`` logs, against training progress (offline gradient steps,
+    then env steps): the fraction of demo states where the critic's action gradient at ``pi(s)`` points toward the
+    demo action (per action dimension, 0.5 is chance), Q of demo, policy and uniform actions, the per-dimension
+    demo-action error of the deterministic policy, and the entropy coefficient.
+
+    :param progress_csv: The run's ``progress.csv``
+    :param path: PNG file
+    :param dim_names: Names of the action dimensions (default: their indices)
+    :return: The path
+    """
+    columns = read_progress(progress_csv)
+    x = columns["progress"]
+    dims = sorted(int(key.rsplit("_", 1)[1]) for key in columns if key.startswith("diag/grad_alignment_"))
+    if not dims:
+        raise ValueError(f"{progress_csv}: no diag/ entries (log them with CriticDiagnosticsCallback)")
+    names = dim_names or [str(d) for d in dims]
+    offline_end = columns.get("offline/gradient_steps")
+    boundary = float(np.nanmax(offline_end)) if offline_end is not None and np.any(np.isfinite(offline_end)) else None
+    fig, axes = plt.subplots(1, 4, figsize=(17, 3.6))
+
+    def draw(ax: plt.Axes, key: str, label: str, **kwargs: Any) -> None:
+        values = columns.get(key)
+        if values is not None:
+            ok = np.isfinite(values)
+            ax.plot(x[ok], values[ok], label=label, **kwargs)
+
+    for d, name in zip(dims, names):
+        draw(axes[0], f"diag/grad_alignment_{d}", name)
+        draw(axes[2], f"diag/action_error_{d}", name)
+    axes[0].axhline(0.5, color="k", lw=0.8, ls="--")
+    axes[0].set(title="dQ/da at pi(s) toward the demo action", ylabel="fraction of demo states", ylim=(-0.02, 1.02))
+    for key, label in (("diag/q_data", "Q(demo action)"), ("diag/q_pi", "Q(pi)"), ("diag/q_uniform", "Q(uniform)")):
+        draw(axes[1], key, label)
+    axes[1].set(title="Q-values on demo states")
+    axes[2].set(title="demo-action error of pi (per dim)", ylabel="mean squared error")
+    draw(axes[3], "diag/ent_coef", "ent_coef")
+    axes[3].set(title="entropy coefficient", yscale="log")
+    for ax in axes:
+        if boundary is not None:
+            ax.axvline(boundary, color="gray", lw=0.8)
+        ax.set_xlabel("offline gradient steps, then + env steps")
+        ax.grid(alpha=0.3)
+    for ax in axes[:3]:
+        ax.legend(fontsize="x-small", ncol=2)
+    return _save(fig, path)
+
+
 def diagnostic_figures(models: dict[str, Any], observations: Any, actions: Any, out_dir: str, prefix: str = "") -> list[str]:
     """
     The paper's diagnostics of models on the same state-action pairs (e.g. after the offline and the online phase):

@@ -56,13 +56,13 @@ def _off_diagonal_squared_sum(x: th.Tensor, y: th.Tensor) -> th.Tensor:
     """
     n_rows, dim = x.shape[-2], x.shape[-1]
     diagonal = ((x * y).sum(dim=-1) ** 2).sum(dim=-1)
-    if dim < n_rows:
-        gram_x = x.transpose(-1, -2) @ x
-        gram_y = gram_x if y is x else y.transpose(-1, -2) @ y
+    if dim < n_rows:  # (under autocast the products may run in bfloat16; the sums are taken in float32)
+        gram_x = (x.transpose(-1, -2) @ x).float()
+        gram_y = gram_x if y is x else (y.transpose(-1, -2) @ y).float()
         full = (gram_x * gram_y).sum(dim=(-1, -2))
     else:
-        full = ((x @ y.transpose(-1, -2)) ** 2).sum(dim=(-1, -2))
-    return full - diagonal
+        full = ((x @ y.transpose(-1, -2)).float() ** 2).sum(dim=(-1, -2))
+    return full - diagonal.float()
 
 
 def dr3_penalty(phi: th.Tensor, phi_next: th.Tensor) -> th.Tensor:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -30,7 +30,14 @@ from sb3_simplified_q.common.regularizers import (
     ntk_penalty,
     uniform_log_density,
 )
-from sb3_simplified_q.simplified_q.policies import CnnPolicy, FeatureCritic, MlpPolicy, MultiInputPolicy, SimplifiedQPolicy
+from sb3_simplified_q.simplified_q.policies import (
+    MIXED_PRECISION,
+    CnnPolicy,
+    FeatureCritic,
+    MlpPolicy,
+    MultiInputPolicy,
+    SimplifiedQPolicy,
+)
 
 SelfSimplifiedQ = TypeVar("SelfSimplifiedQ", bound="SimplifiedQ")
 
@@ -530,7 +537,8 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
                 critic_loss = critic_loss + cql_weight * self.cql_alpha * cql_loss
             if self.ntk_coef > 0:
                 assert phi_next is not None and phi_uniform is not None
-                ntk_loss = ntk_penalty(phi_next, phi_uniform, mode=self.ntk_mode)
+                with self._gram_autocast():
+                    ntk_loss = ntk_penalty(phi_next, phi_uniform, mode=self.ntk_mode)
                 critic_loss = critic_loss + self.ntk_coef * ntk_loss
             if self.dr3_coef > 0:
                 assert phi_next is not None
@@ -588,6 +596,11 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
             with th.no_grad():
                 self.logger.record("train/q_max", q_data.max().item())
                 self.logger.record("train/feature_dot_abs_mean", feature_dot_abs_mean(phi_data, phi_data).item())
+
+    def _gram_autocast(self) -> Any:
+        """Autocast of the NTK Gram products: bfloat16 with ``mixed_precision="bf16"`` (sums stay in float32)."""
+        dtype = MIXED_PRECISION.get(getattr(self.policy, "mixed_precision", None))
+        return th.autocast(self.device.type, dtype=dtype) if dtype is not None else nullcontext()
 
     def _sample_policy(self, observations: Any, next_observations: Any) -> tuple[th.Tensor, th.Tensor]:
         """
