@@ -3,12 +3,16 @@ Gradient updates per second of the learners, measured in one run so that the rat
 
 [a] low-dim observations: SimplifiedQ vs SB3's SAC vs sb3-contrib's CrossQ, same widths and batch size.
 [b] image task (64x64x3 image + proprio + vacuum), batch 256: SB3's SAC with MultiInputPolicy defaults (NatureCNN)
-    vs SimplifiedQ with a frozen encoder and the latent cache (at SAC's widths and at the paper's widths).
+    vs SimplifiedQ with a frozen encoder and the latent cache (at SAC's widths and at the paper's widths). Both
+    buffers are filled the same way, one env transition at a time through ``replay_buffer.add``, and that insertion
+    is timed: the latent cache pays its encoder there, SAC inside every update. The ratios count, per update, the
+    update plus the insertion of one transition (one update per env step, the paper's UTD).
 [c] the paper's block: 60 updates at batch 512, actor 64x64 tanh, twin 2048x2048 ReLU critics, frozen encoder + cache;
     end to end (E2E, an encoder each for actor and critic), timed over fewer updates and scaled to 60.
 [d] bf16 autocast vs float32 on the same blocks; the batched critic ensemble vs a loop over critics.
 
-Only ``train()`` is timed (sampling included), on buffers filled with random data beforehand.
+Elsewhere only ``train()`` is timed (sampling included), on buffers filled with random data beforehand. FLOP counts
+are analytic (``paper_block_gflop``), not measured.
 
 Example::
 
@@ -127,15 +131,23 @@ def random_episodes(space: spaces.Space, n_transitions: int, length: int = 60, s
     return DemoDataset(episodes)
 
 
-def fill_online(model, n_transitions: int) -> None:
-    """Fill an SB3 replay buffer step by step with random transitions (as the model's env gives them)."""
+def fill_online(model, n_transitions: int) -> float:
+    """
+    Fill a replay buffer step by step with random transitions (as the model's env gives them).
+
+    :return: Seconds per transition spent in ``replay_buffer.add`` (the env's own time excluded)
+    """
     env = model.get_env()
     obs = env.reset()
+    spent = 0.0
     for _ in range(n_transitions):
         action = np.array([env.action_space.sample()])
         next_obs, reward, done, infos = env.step(action)
+        start = time.perf_counter()
         model.replay_buffer.add(obs, next_obs, action, reward, done, infos)
+        spent += time.perf_counter() - start
         obs = next_obs
+    return spent / n_transitions
 
 
 def prepared(model, n_transitions: int):
@@ -237,13 +249,21 @@ def main() -> None:
             "SQ-frozen-cache-paper": frozen(batch),
             "SQ-frozen-cache-paper-bf16": frozen(batch, mixed_precision="bf16"),
         }
-        models = {name: prepared(model, 2000) for name, model in models.items()}
+        insert = {}
+        for name, model in models.items():
+            insert[name] = fill_online(model, 2000)
+            model.set_logger(configure(None, []))
         n_updates = {"SAC": 10, "SQ-frozen-cache-256": 50, "SQ-frozen-cache-256-bf16": 50}
         n_updates.update({"SQ-frozen-cache-paper": 5, "SQ-frozen-cache-paper-bf16": 10})
         times = seconds_per_update(models, n_updates, rep)
+        total = {name: times[name] + insert[name] for name in models}
         rates = " | ".join(f"{name} {1 / t:.1f}" for name, t in times.items())
-        ratios = ", ".join(f"{name}/SAC {times['SAC'] / t:.1f}x" for name, t in times.items() if name != "SAC")
-        print(f"[b] image, batch {batch}, updates/s: {rates}; {ratios} (SAC: MultiInputPolicy defaults, NatureCNN, 256x256)")
+        costs = " | ".join(f"{name} {1e3 * insert[name]:.2f}" for name in models)
+        ratios = ", ".join(f"{name}/SAC {total['SAC'] / t:.1f}x" for name, t in total.items() if name != "SAC")
+        print(
+            f"[b] image, batch {batch}, both buffers filled through add(): updates/s {rates}; insertion ms/transition "
+            f"{costs}; per update + one insertion: {ratios} (SAC: MultiInputPolicy defaults, NatureCNN, 256x256)"
+        )
 
     if "c" not in args.skip or "d" not in args.skip:
         batch = 512
@@ -267,7 +287,8 @@ def main() -> None:
         )
         work = 60 * paper_block_gflop()
         print(
-            f"[c] the frozen block is {work / 1e3:.1f} TFLOP: at the matmul rates above its floor on this machine is "
+            f"[c] the frozen block is {work / 1e3:.1f} TFLOP (analytic count): at the matmul rates above its floor on this "
+            f"machine is "
             f"{work / fp32_rate:.0f} s fp32, {work / bf16_rate:.0f} s bf16; "
             f"achieved {work / block['frozen-cache']:.0f} / {work / block['frozen-cache-bf16']:.0f} GFLOP/s"
         )

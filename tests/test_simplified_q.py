@@ -72,7 +72,9 @@ def test_smoke_two_vec_envs(name):
 @pytest.mark.parametrize("cql_mode", ["weighted", "logsumexp"])
 @pytest.mark.parametrize("ntk_mode", ["gram", "cross"])
 def test_loss_variants(cql_mode, ntk_mode):
-    model = SimplifiedQ("MlpPolicy", "Pendulum-v1", cql_mode=cql_mode, ntk_mode=ntk_mode, cql_n_actions=3, seed=0, **SMALL)
+    model = SimplifiedQ(
+        "MlpPolicy", "Pendulum-v1", cql_mode=cql_mode, ntk_mode=ntk_mode, cql_n_actions=3, ntk_coef=0.2, seed=0, **SMALL
+    )
     model.learn(40)
     values = model.logger.name_to_value
     for key in ("critic_loss", "td_loss", "cql_loss", "ntk_loss", "actor_loss", "ent_coef", "q_mean", "q_max"):
@@ -82,7 +84,7 @@ def test_loss_variants(cql_mode, ntk_mode):
 
 
 def test_no_target_network_half_the_critic_parameters():
-    sq = SimplifiedQ("MlpPolicy", "Pendulum-v1", seed=0)
+    sq = SimplifiedQ("MlpPolicy", "Pendulum-v1", seed=0, use_target_network=False)
     cql = CQL("MlpPolicy", "Pendulum-v1", seed=0)
     assert sq.critic_target is None and sq.policy.critic_target is None
     assert cql.critic_target is not None
@@ -159,7 +161,7 @@ def test_save_load_round_trip(name, tmp_path):
 
 
 def test_policy_save_load(tmp_path):
-    model = run_smoke(SimplifiedQ, "MlpPolicy", "Pendulum-v1")
+    model = run_smoke(SimplifiedQ, "MlpPolicy", "Pendulum-v1", use_target_network=False)
     model.policy.save(tmp_path / "policy.pth")
     policy = type(model.policy).load(tmp_path / "policy.pth")
     obs = np.stack([model.observation_space.sample() for _ in range(4)])
@@ -263,6 +265,7 @@ def test_learns_pendulum():
         ntk_coef=0.01,
         cql_alpha=0.0,
         n_steps=3,  # the measured figures are with 3-step returns
+        use_target_network=False,  # Simplified Q's bootstrap ("auto" gives SAC's target critic without demos)
         policy_kwargs=dict(net_arch=[64, 64]),
         seed=0,
     )
@@ -283,19 +286,26 @@ def _pendulum_demos(n_episodes: int = 2):
 def test_auto_settings_follow_the_demonstrations(tmp_path):
     """``"auto"``: the paper's CQL 1.0, beta 0.2 and 3-step returns with demos, SAC-like settings without."""
     online = SimplifiedQ("MlpPolicy", "Pendulum-v1")
-    assert (online.cql_alpha, online.ntk_coef, online.n_steps, online.replay_buffer.n_steps) == (0.0, 0.01, 1, 1)
+    assert (online.cql_alpha, online.ntk_coef, online.n_steps, online.replay_buffer.n_steps) == (0.0, 0.0, 1, 1)
+    # without demos: SAC's target critic
+    assert online.use_target_network and online.critic_target is not None and online.use_target_network_setting == "auto"
     assert online.gradient_steps == -1 and online.train_freq.frequency == 1  # one update per env step, after episodes
     demos = _pendulum_demos()
     o2o = SimplifiedQ("MlpPolicy", "Pendulum-v1", demos=demos)
     assert (o2o.cql_alpha, o2o.ntk_coef, o2o.n_steps, o2o.replay_buffer.n_steps) == (1.0, 0.2, 3, 3)
+    assert not o2o.use_target_network and o2o.critic_target is None and o2o.policy.critic_target is None
     # numbers given by the user win either way
     explicit = SimplifiedQ("MlpPolicy", "Pendulum-v1", demos=demos, cql_alpha=0.5, ntk_coef=0.0, n_steps=2)
     assert (explicit.cql_alpha, explicit.ntk_coef, explicit.n_steps, explicit.replay_buffer.n_steps) == (0.5, 0.0, 2, 2)
     # demos added to the buffer after construction: learn() switches to the paper's settings
     late = SimplifiedQ("MlpPolicy", "Pendulum-v1", batch_size=16, policy_kwargs=dict(net_arch=[8]))
     late.replay_buffer.add_demos(demos)
+    assert late.critic_target is not None
     late.learn(5)
     assert (late.cql_alpha, late.ntk_coef, late.n_steps, late.replay_buffer.n_steps) == (1.0, 0.2, 3, 3)
+    # ... and drops the target critic: the paper's bootstrap from the online critic
+    assert not late.use_target_network and late.critic_target is None and late.policy.critic_target is None
+    assert late.policy_kwargs["use_target_network"] is False
     offline = SimplifiedQ("MlpPolicy", "Pendulum-v1", batch_size=16, policy_kwargs=dict(net_arch=[8]))
     offline.replay_buffer.add_demos(demos)
     offline.learn_offline(2)  # an offline phase run directly also takes the settings of demos
@@ -304,12 +314,20 @@ def test_auto_settings_follow_the_demonstrations(tmp_path):
     late.save(tmp_path / "late.zip")
     loaded = SimplifiedQ.load(tmp_path / "late.zip")
     assert (loaded.cql_alpha_setting, loaded.cql_alpha, loaded.n_steps) == ("auto", 1.0, 3)
+    assert loaded.critic_target is None and not loaded.use_target_network
+    # an explicit choice is never changed
+    kept = SimplifiedQ("MlpPolicy", "Pendulum-v1", use_target_network=True, batch_size=16, policy_kwargs=dict(net_arch=[8]))
+    kept.replay_buffer.add_demos(demos)
+    kept.learn(5)
+    assert kept.critic_target is not None and kept.cql_alpha == 1.0
     # the presets follow the same rule
     cql = CQL("MlpPolicy", "Pendulum-v1")
     assert (cql.cql_alpha, cql.ntk_coef, cql.n_steps) == (0.0, 0.0, 1)
 
 
-@pytest.mark.parametrize("kwargs", [dict(cql_alpha="on"), dict(ntk_coef="autox"), dict(n_steps="three")])
+@pytest.mark.parametrize(
+    "kwargs", [dict(cql_alpha="on"), dict(ntk_coef="autox"), dict(n_steps="three"), dict(use_target_network="yes")]
+)
 def test_auto_settings_bad_values(kwargs):
     name = next(iter(kwargs))
     with pytest.raises(ValueError, match=name):

@@ -65,7 +65,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
     demo + 256 online), one gradient step per env step collected, run after every episode (60 after a
     60-step attempt), uniform CQL proposal with the distance-weighted penalty; with
     demonstrations ``"auto"`` gives its ``cql_alpha=1``, ``ntk_coef=0.2`` and 3-step returns, without them
-    online-RL settings (``cql_alpha=0``, ``ntk_coef=0.01``, 1-step returns as SAC).
+    SAC's online-RL settings (a target critic, ``cql_alpha=0``, ``ntk_coef=0``, 1-step returns).
 
     :param policy: The policy model to use (MlpPolicy, CnnPolicy, MultiInputPolicy)
     :param env: The environment to learn from (if registered in Gym, can be str)
@@ -100,12 +100,14 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         ``cql_alpha``, at this gap (5 in the released code); ``None``: the coefficient is ``cql_alpha`` alone
     :param cql_weight_lr: Learning rate of the CQL Lagrange multiplier (with ``cql_target_gap``)
     :param ntk_coef: Coefficient beta of the NTK regulariser (0 disables it); ``"auto"`` (default): the paper's 0.2
-        with demonstrations, else 0.01
+        with demonstrations, else 0 (with SAC's target critic, see ``use_target_network``)
     :param ntk_mode: ``"gram"`` (the released code: squared Gram matrix of ``[Phi(s_n, a_n); Phi(s, a_u)]``
         without its diagonal; the default, as it is what the paper's results were obtained with) or
         ``"cross"`` (the paper's equation: squared dot products of independently paired states)
     :param dr3_coef: Coefficient of DR3's unsquared consecutive feature dot product (0 disables it)
-    :param use_target_network: Bootstrap from a polyak-averaged target critic (the baselines) instead of the online one
+    :param use_target_network: Bootstrap from a polyak-averaged target critic (the baselines) instead of the online one;
+        ``"auto"`` (default): the paper's online-critic bootstrap with demonstrations (``demos``, or a demo store that
+        holds some when ``learn()`` starts: the target critic is then dropped), SAC's target critic without them
     :param target_update_interval: update the target network every ``target_update_interval`` gradient steps
     :param deterministic_backup: Leave the entropy term out of the target (as the released code)
     :param actor_bc_coef: Weight of a behaviour-cloning term in the actor loss (not in the paper; 0 disables it):
@@ -176,7 +178,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         ntk_coef: float | str = "auto",
         ntk_mode: str = "gram",
         dr3_coef: float = 0.0,
-        use_target_network: bool = False,
+        use_target_network: bool | str = "auto",
         target_update_interval: int = 1,
         deterministic_backup: bool = True,
         actor_bc_coef: float = 0.0,
@@ -219,6 +221,8 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         _check_coefficients(actor_bc_coef=actor_bc_coef, cql_weight_lr=cql_weight_lr)
         if offline_gradient_steps < 0:
             raise ValueError(f"offline_gradient_steps must be non-negative, got {offline_gradient_steps}")
+        if use_target_network != "auto" and not isinstance(use_target_network, (bool, np.bool_)):
+            raise ValueError(f"use_target_network must be a bool or 'auto', got {use_target_network!r}")
         if async_learning and use_sde:
             raise ValueError("async_learning does not support use_sde (the actor's noise would be the learner's)")
         if not async_utd > 0:
@@ -275,7 +279,9 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         self.actor_bc_coef = actor_bc_coef
         self.ntk_mode = ntk_mode
         self.dr3_coef = dr3_coef
-        self.use_target_network = use_target_network
+        #: As given (``"auto"`` or a bool); ``use_target_network`` holds the value in use
+        self.use_target_network_setting: bool | str | None = use_target_network if _init_setup_model else None
+        self.use_target_network = (not has_demos) if use_target_network == "auto" else bool(use_target_network)
         self.target_update_interval = target_update_interval
         self.deterministic_backup = deterministic_backup
         self.demo_paths = demo_paths(demos)
@@ -290,9 +296,9 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         self.async_publish_interval = async_publish_interval
         self._offline_steps_done = 0
         self.policy_kwargs = {**self.policy_kwargs}
-        self.policy_kwargs.setdefault("use_target_network", use_target_network)
-        if self.policy_kwargs["use_target_network"] != use_target_network:
+        if "use_target_network" in self.policy_kwargs:
             raise ValueError("use_target_network is an algorithm argument: do not set it in policy_kwargs")
+        self.policy_kwargs["use_target_network"] = self.use_target_network
         if _init_setup_model:
             self._setup_model()
 
@@ -377,8 +383,21 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         if self.verbose >= 1 and resolved != self._auto_values():
             print(f"{type(self).__name__}: cql_alpha={resolved[0]}, ntk_coef={resolved[1]}, n_steps={resolved[2]}")
         self.cql_alpha, self.ntk_coef, self.n_steps = resolved
+        if getattr(self, "use_target_network_setting", None) == "auto" and self.has_demos() and self.critic_target is not None:
+            self._drop_target_network()  # demos arrived after the model was built: the paper's bootstrap
         if self._buffer_takes_n_steps and hasattr(self.replay_buffer, "add_demos"):
             self.replay_buffer.n_steps = self.n_steps  # returns are computed at sample time
+
+    def _drop_target_network(self) -> None:
+        """Bootstrap from the online critic from now on (``use_target_network="auto"`` once there are demonstrations)."""
+        if self.verbose >= 1:
+            print(f"{type(self).__name__}: use_target_network=False (demonstrations)")
+        self.policy.critic_target = None
+        self.policy.use_target_network = False
+        self.policy_kwargs["use_target_network"] = False
+        self.use_target_network = False
+        self.batch_norm_stats_target = []
+        self._create_aliases()
 
     def _auto_values(self) -> tuple[float, float, int]:
         return self.cql_alpha, self.ntk_coef, self.n_steps
@@ -712,8 +731,9 @@ def _requires_grad(parameters: list[th.nn.Parameter], flag: bool) -> Iterator[No
 
 #: What ``"auto"`` gives with demonstrations: the paper's offline-to-online settings
 AUTO_WITH_DEMOS: dict[str, float] = {"cql_alpha": 1.0, "ntk_coef": 0.2, "n_steps": 3}
-#: ... and without: online RL from scratch as SAC does it (no CQL penalty, 1-step returns) with a small beta
-AUTO_WITHOUT_DEMOS: dict[str, float] = {"cql_alpha": 0.0, "ntk_coef": 0.01, "n_steps": 1}
+#: ... and without: online RL from scratch as SAC does it (with its target critic: no CQL penalty, no NTK term, 1-step
+#: returns)
+AUTO_WITHOUT_DEMOS: dict[str, float] = {"cql_alpha": 0.0, "ntk_coef": 0.0, "n_steps": 1}
 
 
 def _resolve_auto(

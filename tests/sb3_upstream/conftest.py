@@ -8,8 +8,8 @@ cases that SAC runs upstream are kept: those parametrised with ``SAC``, and the 
 ``SAC``; the cases of the other SB3 algorithms are deselected.
 
 Exclusions (``EXCLUDED``, skipped with the reason): the cases that read ``model.critic_target``
-(``test_features_extractor_target_net`` and three train/eval-mode cases), for the algorithms that have no target
-network by design (``SimplifiedQ``, ``CrossQCQL``); and for ``CrossQCQL`` the two save/load cases that fill every
+(``test_features_extractor_target_net`` and three train/eval-mode cases), for ``CrossQCQL``, which has no target
+network by design (``SimplifiedQ`` without demonstrations keeps SAC's, so it runs them); and for ``CrossQCQL`` the two save/load cases that fill every
 state-dict entry with ``th.rand_like``, which fails on batch renormalisation's integer step counter (sb3-contrib's
 CrossQ fails them the same way).
 
@@ -45,7 +45,8 @@ ALGORITHMS: dict[str, type] = {
 }
 #: SB3's SAC and sb3-contrib's CrossQ, for reference runs only (``SB3_UPSTREAM_ALGOS=sac``): the same cases
 REFERENCE: dict[str, type] = {"sac": SAC, "crossq": CrossQ}
-NO_TARGET_NETWORK = ("simplified_q", "crossq_cql")
+#: ``SimplifiedQ`` without demonstrations (SB3's tests have none) keeps SAC's target critic (``use_target_network="auto"``)
+NO_TARGET_NETWORK = ("crossq_cql",)
 #: What the baselines' presets change is the critic (target critic and polyak updates, LayerNorm, batch
 #: renormalisation, DR3's term): these files exercise it; the actor and policy classes are SimplifiedQ's
 BASELINE_FILES = (
