@@ -93,9 +93,13 @@ MODE_HYPERPARAMS: dict[str, dict[str, Any]] = {"state": {}, "image": {"batch_siz
 MODE_PHASES: dict[str, tuple[int, int]] = {"state": (5000, 200), "image": (1200, 40)}
 
 
-def hyperparameters(obs_mode: str) -> dict[str, Any]:
-    """The algorithm's keyword arguments of an observation mode."""
-    return {**CPU_HYPERPARAMS, **MODE_HYPERPARAMS[obs_mode]}
+#: With --async-learning: one update per env step at most, each attempt at most one attempt behind that schedule
+ASYNC_HYPERPARAMS: dict[str, Any] = {"async_learning": True, "async_utd": 1.0, "async_max_lag": 60}
+
+
+def hyperparameters(obs_mode: str, async_learning: bool = False) -> dict[str, Any]:
+    """The algorithm's keyword arguments of an observation mode (serial, or asynchronous acting and learning)."""
+    return {**CPU_HYPERPARAMS, **MODE_HYPERPARAMS[obs_mode], **(ASYNC_HYPERPARAMS if async_learning else {})}
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -111,6 +115,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=0, help="Seed of the run")
     parser.add_argument("--diag-freq", type=int, default=250, help="Training steps between two diag/ measurements")
     parser.add_argument("--checkpoint-freq", type=int, default=600, help="Training steps between two checkpoints")
+    parser.add_argument(
+        "--async-learning", action="store_true", help="Act and learn at the same time (docs/async.md; offline stays serial)"
+    )
     parser.add_argument("--resume", action="store_true", help="Continue from the newest checkpoint in --out")
     parser.add_argument("--threads", type=int, default=1, help="PyTorch threads (1 is fastest on a shared machine)")
     parser.add_argument("--no-progress", action="store_true", help="Hide the progress bar")
@@ -149,7 +156,7 @@ def train(args: argparse.Namespace, out: str) -> tuple[SimplifiedQ, dict[str, fl
             demos=os.path.abspath(args.demos),  # the saved models find their demos from any folder
             offline_gradient_steps=args.offline_steps,
             seed=args.seed,
-            **hyperparameters(args.obs_mode),
+            **hyperparameters(args.obs_mode, args.async_learning),
         )
     model.set_logger(configure(out, ["csv"]))
     env_id, env_kwargs = ENVS[args.obs_mode]
@@ -226,7 +233,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ensure_demos(args.demos, env_id, env_kwargs, n=args.n_demos, seed=0)
     demo_s = time.time() - demo_start
 
-    algo_kwargs = hyperparameters(args.obs_mode)
+    algo_kwargs = hyperparameters(args.obs_mode, args.async_learning)
     config = {"env_id": env_id, "env_kwargs": env_kwargs, "algo": "simplified_q", **vars(args), **algo_kwargs}
     config["policy_kwargs"] = {key: getattr(value, "__name__", value) for key, value in algo_kwargs["policy_kwargs"].items()}
     with open(os.path.join(out, "config.json"), "w") as file:

@@ -198,3 +198,16 @@ def test_main_job_and_resume(tmp_path):
     assert resumed["offline_gradient_steps"] == 4  # not run again
     assert resumed["online_episodes"] == 2 and resumed["gradient_steps"] > summary["gradient_steps"]
     assert [e["episodes"] for e in resumed["evaluations"]] == [2]  # its own process's evaluation only
+
+
+def test_main_job_async_learning(tmp_path):
+    main_job = load_script("main_job")
+    out = tmp_path / "main"
+    argv = ["--out", str(out), "--demos", str(tmp_path / "state_2.hdf5"), "--n-demos", "2", "--offline-steps", "4"]
+    argv += ["--eval-episodes", "1", "--no-progress", "--threads", "1", "--eval-every", "0", "--episodes", "2", "--diag-freq", "20"]
+    summary = main_job.main([*argv, "--async-learning"])
+    config = json.loads((out / "config.json").read_text())
+    assert config["async_learning"] is True and config["async_max_lag"] == 60
+    # the learner did one update per env step, as the serial schedule (and 4 offline ones before)
+    assert summary["online_episodes"] == 2 and summary["gradient_steps"] == 4 + summary["online_timesteps"]
+    assert SimplifiedQ.load(out / "model.zip").async_learning
