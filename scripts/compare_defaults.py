@@ -34,7 +34,8 @@ def main() -> None:
             model.learn(args.steps)
             mean, std = evaluate_policy(model, model.get_env(), n_eval_episodes=10, deterministic=True)
             returns[name].append(float(mean))
-            print(f"[defaults] {args.env} {name} seed={seed} steps={args.steps}: mean return {mean:.1f} +- {std:.1f}", flush=True)
+            head = f"[defaults] {args.env} {name} seed={seed} steps={args.steps}"
+            print(f"{head}: mean return {mean:.1f} +- {std:.1f}", flush=True)
     line = ", ".join(f"{name} {np.mean(values):.1f}" for name, values in returns.items())
     print(f"[defaults] {args.env} {args.steps} steps, mean over seeds {args.seeds}: {line}")
 

@@ -204,7 +204,8 @@ def test_main_job_async_learning(tmp_path):
     main_job = load_script("main_job")
     out = tmp_path / "main"
     argv = ["--out", str(out), "--demos", str(tmp_path / "state_2.hdf5"), "--n-demos", "2", "--offline-steps", "4"]
-    argv += ["--eval-episodes", "1", "--no-progress", "--threads", "1", "--eval-every", "0", "--episodes", "2", "--diag-freq", "20"]
+    argv += ["--eval-episodes", "1", "--no-progress", "--threads", "1", "--eval-every", "0", "--episodes", "2"]
+    argv += ["--diag-freq", "20"]
     summary = main_job.main([*argv, "--async-learning"])
     config = json.loads((out / "config.json").read_text())
     assert config["async_learning"] is True and config["async_max_lag"] == 60

@@ -7,11 +7,11 @@ with that module's ``SAC`` bound to the algorithm, under the node ``<file>::<alg
 cases that SAC runs upstream are kept: those parametrised with ``SAC``, and the unparametrised ones whose code names
 ``SAC``; the cases of the other SB3 algorithms are deselected.
 
-Exclusions (``EXCLUDED``, skipped with the reason): the cases that read ``model.critic_target``
-(``test_features_extractor_target_net`` and three train/eval-mode cases), for ``CrossQCQL``, which has no target
-network by design (``SimplifiedQ`` without demonstrations keeps SAC's, so it runs them); and for ``CrossQCQL`` the two save/load cases that fill every
-state-dict entry with ``th.rand_like``, which fails on batch renormalisation's integer step counter (sb3-contrib's
-CrossQ fails them the same way).
+Exclusions (``EXCLUDED``, skipped with the reason): for ``CrossQCQL``, which has no target network by design, the
+cases that read ``model.critic_target`` (``test_features_extractor_target_net`` and three train/eval-mode cases;
+``SimplifiedQ`` without demonstrations keeps SAC's target critic, so it runs them), and the two save/load cases that
+fill every state-dict entry with ``th.rand_like``, which fails on batch renormalisation's integer step counter
+(sb3-contrib's CrossQ fails them the same way).
 
 ``SimplifiedQ`` runs all the files; the baselines run ``BASELINE_FILES``, a cheaper subset that covers what their
 presets change (target critic, LayerNorm and batch renormalisation in the critic, DR3's regulariser): saving and
