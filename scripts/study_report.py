@@ -1,7 +1,8 @@
 """
 Aggregate the records of ``scripts/study.py`` over seeds: for each configuration and evaluation point, the success
 and P-stop rates over seeds as IQM and mean with 95% stratified bootstrap CIs (rliable), and the pooled success over
-all evaluation attempts with its Wilson 95% interval.
+all evaluation attempts with its Wilson 95% interval; then, per configuration with an online phase, the paper's
+ablation metric: the success and P-stop rates over all training attempts of the online phase (``[overall]`` lines).
 
     python scripts/study_report.py results/study/records.jsonl [--names sq bc] [--min-seeds 3]
 """
@@ -57,6 +58,38 @@ def main(argv: list[str] | None = None) -> None:
             f"success IQM {s['iqm']:.2f} [{s['iqm_ci'][0]:.2f}, {s['iqm_ci'][1]:.2f}] mean {s['mean']:.2f} "
             f"(per seed {' '.join(f'{v:.2f}' for v in success[:, 0])}; pooled 95% {low:.2f}-{high:.2f}) "
             f"p_stop mean {p['mean']:.2f} [{p['mean_ci'][0]:.2f}, {p['mean_ci'][1]:.2f}]{train_text}"
+        )
+
+    overall(list(groups.values()), args.min_seeds)
+
+
+def overall(groups: list[dict[int, dict]], min_seeds: int) -> None:
+    """Print, per configuration, the training success and P-stop rates over all online attempts (the paper's ablation metric)."""
+    blocks: dict[str, dict[int, list[dict]]] = defaultdict(lambda: defaultdict(list))
+    for runs in groups:
+        for seed, record in runs.items():
+            if record["phase"] == "online" and record.get("train_success") is not None:
+                blocks[record["name"]][seed].append(record)
+    for name in sorted(blocks):
+        per_seed = blocks[name]
+        if len(per_seed) < min_seeds:
+            continue
+        seeds = sorted(per_seed)
+        rates = {}
+        for key in ("train_success", "train_p_stop"):
+            # blocks of attempts between evaluations, weighted by their numbers of attempts
+            rates[key] = []
+            for seed in seeds:
+                records = sorted(per_seed[seed], key=lambda r: r["attempts"])
+                sizes = np.diff([0] + [r["attempts"] for r in records])
+                rates[key].append(float(np.average([r[key] for r in records], weights=sizes)))
+        attempts = [max(r["attempts"] for r in per_seed[seed]) for seed in seeds]
+        low, high = wilson_interval(np.mean(rates["train_success"]), sum(attempts))
+        print(
+            f"[overall] {name} seeds={seeds} attempts={attempts[0]} training success mean "
+            f"{np.mean(rates['train_success']):.3f} (per seed {' '.join(f'{v:.2f}' for v in rates['train_success'])}; "
+            f"pooled 95% {low:.2f}-{high:.2f}) P-stop mean {np.mean(rates['train_p_stop']):.3f} "
+            f"(per seed {' '.join(f'{v:.2f}' for v in rates['train_p_stop'])})"
         )
 
 
