@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def overall(groups: list[dict[int, dict]], min_seeds: int) -> None:
-    """Print, per configuration, the training success and P-stop rates over all online attempts (the paper's ablation metric)."""
+    """Per configuration: training success and P-stop rates over all online attempts (the paper's ablation metric)."""
     blocks: dict[str, dict[int, list[dict]]] = defaultdict(lambda: defaultdict(list))
     for runs in groups:
         for seed, record in runs.items():
