@@ -62,6 +62,26 @@ def test_lagrange_multiplier_moves_toward_the_gap(penalty, direction):
     assert model.log_cql_weight.item() == pytest.approx(direction * 1e-3, rel=1e-4)
 
 
+def test_lagrange_multiplier_second_step_and_clip_by_hand():
+    """Adam's second step depends on the ratio of the two gradients, d(loss)/d(log w) = -w (alpha * penalty - gap)."""
+    lr, alpha, gap = 1e-2, 2.0, 5.0
+    model = make_model(cql_mode="robomimic", cql_target_gap=gap, cql_weight_lr=lr, cql_alpha=alpha)
+    penalties = (4.0, 3.0)  # alpha * penalty - gap = 3, then 1
+    log_w, m, v = 0.0, 0.0, 0.0
+    beta1, beta2, eps = 0.9, 0.999, 1e-8
+    for t, penalty in enumerate(penalties, start=1):
+        returned = model._update_cql_weight(th.tensor(penalty))
+        assert returned.item() == pytest.approx(np.exp(log_w), rel=1e-6)  # the multiplier before the step
+        grad = -np.exp(log_w) * (alpha * penalty - gap)
+        m, v = beta1 * m + (1 - beta1) * grad, beta2 * v + (1 - beta2) * grad**2
+        log_w -= lr * (m / (1 - beta1**t)) / (np.sqrt(v / (1 - beta2**t)) + eps)
+        assert model.log_cql_weight.item() == pytest.approx(log_w, rel=1e-5)
+    # the returned multiplier is clipped to [0, 1e6]
+    with th.no_grad():
+        model.log_cql_weight.fill_(20.0)
+    assert model._update_cql_weight(th.tensor(4.0)).item() == 1e6
+
+
 def test_robomimic_mode_trains_and_logs_its_multiplier():
     model = make_model(cql_mode="robomimic", cql_n_actions=3, cql_target_gap=5.0, learning_starts=0)
     model.learn(200)
