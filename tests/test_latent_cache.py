@@ -174,3 +174,25 @@ def test_model_with_cache_demos_and_reload(tmp_path):
         cached, loaded.policy.latent_encoder().encode_images("image", images.transpose(0, 3, 1, 2)), atol=1e-5
     )
     loaded.learn(10)
+
+
+def test_async_learning_with_the_cache():
+    """The actor encodes new images with the frozen encoder while the learner trains on cached latents."""
+    demos = DemoDataset([episode(10, 0, seed=1), episode(10, 100, seed=2)])
+    model = SimplifiedQ(
+        "MultiInputPolicy",
+        DictImageEnv(),
+        batch_size=8,
+        demos=demos,
+        policy_kwargs=image_policy_kwargs("random", actor_arch=(16,), critic_arch=(16,), **SMALL_ENCODER),
+        replay_buffer_class=LatentCacheReplayBuffer,
+        async_learning=True,
+        async_max_lag=0,
+        seed=0,
+    )
+    model.learn(60)
+    assert model.replay_buffer.online_size() == model.num_timesteps == 60
+    assert model._n_updates == 60  # one per env step, as the serial schedule
+    # batches sampled afterwards hold cached latents (not images)
+    obs = model.replay_buffer.sample(4).observations
+    assert obs["image"].shape == (4, SMALL_ENCODER["latent_dim"]) and th.isfinite(obs["image"]).all()
