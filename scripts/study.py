@@ -29,6 +29,8 @@ import sb3_simplified_q.envs  # noqa: F401 - registers the envs
 from sb3_simplified_q import ALGOS
 from sb3_simplified_q.common.callbacks import HeldOutEvalCallback
 from sb3_simplified_q.common.diagnostics import policy_diagnostics, sample_state_actions
+from sb3_simplified_q.common.extractors import image_policy_kwargs
+from sb3_simplified_q.common.latent_cache import LatentCacheReplayBuffer
 from sb3_simplified_q.envs import ensure_demos
 
 EVAL_SEED = 1_000_000
@@ -78,6 +80,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--eval-episodes", type=int, default=50)
     parser.add_argument("--kwargs", default="{}", help="JSON overrides of the algorithm's keyword arguments")
     parser.add_argument("--out", default="results/study/records.jsonl")
+    parser.add_argument(
+        "--encoder",
+        default=None,
+        help="Image agent: a pretrained encoder checkpoint (frozen, scripts/pretrain_encoder.py) or 'random'; the "
+        "latents are cached (LatentCacheReplayBuffer) and the actor and critics keep the study's widths",
+    )
     parser.add_argument("--threads", type=int, default=1)
     return parser.parse_args(argv)
 
@@ -92,6 +100,12 @@ def build_model(args: argparse.Namespace, env: gym.Env, demos: str) -> Any:
             kwargs["policy_kwargs"][key] = getattr(nn, kwargs["policy_kwargs"][key])
     if isinstance(kwargs.get("train_freq"), list):
         kwargs["train_freq"] = tuple(kwargs["train_freq"])
+    if args.encoder is not None:  # the paper's image agent: frozen encoder, latent cache, the study's MLP widths
+        arch = kwargs["policy_kwargs"]["net_arch"]
+        mode, checkpoint = ("random", None) if args.encoder == "random" else ("frozen", args.encoder)
+        image_kwargs = image_policy_kwargs(mode, checkpoint, actor_arch=tuple(arch["pi"]), critic_arch=tuple(arch["qf"]))
+        kwargs["policy_kwargs"] = {**kwargs["policy_kwargs"], **image_kwargs}
+        kwargs["replay_buffer_class"] = LatentCacheReplayBuffer
     if args.algo == "bc":
         bc_kwargs = {key: kwargs[key] for key in BC_KEYS if key in kwargs}
         bc_kwargs["policy_kwargs"] = kwargs["policy_kwargs"]  # the same actor (the critic entries are ignored)
