@@ -8,12 +8,12 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from conftest import ChainEnv, chain_demos
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_simplified_q import CQL, SimplifiedQ
 from sb3_simplified_q.common.async_learning import AsyncRunner
 from sb3_simplified_q.common.callbacks import AtomicCheckpointCallback, resume_from
+from tests.conftest import ChainEnv, chain_demos
 
 KWARGS = dict(batch_size=32, buffer_size=5000, learning_starts=0, seed=0, policy_kwargs=dict(net_arch=[32, 32]))
 

@@ -104,7 +104,13 @@ def test_encoder_modes_train_save_load(encoder_mode, checkpoint, tmp_path):
         assert not isinstance(model.replay_buffer, LatentCacheReplayBuffer)
     else:
         assert actor_encoder is critic_encoder
-        assert changed == set()  # the frozen encoder does not change in training
+        # the frozen encoder does not change in training (a target critic, kept without demos, holds a polyak-averaged
+        # copy of it, equal up to rounding)
+        assert {name for name in changed if not name.startswith("critic_target.")} == set()
+        if model.critic_target is not None:
+            target = dict(model.critic_target.features_extractor.encoders["image"].named_parameters())
+            for name, param in critic_encoder.named_parameters():
+                assert th.allclose(target[name], param, atol=1e-6), name
         assert not any(p.requires_grad for p in actor_encoder.parameters())
     if encoder_mode == "frozen":
         reference = load_encoder(checkpoint)
