@@ -108,16 +108,14 @@ class AsyncRunner:
         finally:
             with self._cond:
                 self._done = True
-                self._in_update = False
                 self._cond.notify_all()
 
     def publish(self) -> None:
         """Copy the learner's actor weights to the acting policy."""
         source = getattr(self.model.policy, "actor", self.model.policy)
         target = getattr(self.acting_policy, "actor", self.acting_policy)
-        state = {key: value.detach().clone() for key, value in source.state_dict().items()}
-        with self._weights_lock:
-            target.load_state_dict(state)
+        with self._weights_lock:  # (called between two updates, or once the learner has stopped: the source is still)
+            target.load_state_dict(source.state_dict())
         self._since_publish = 0
         self.n_published += 1
 
