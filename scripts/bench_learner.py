@@ -42,8 +42,9 @@ from sb3_simplified_q.common.extractors import ImageEncoder, image_policy_kwargs
 from sb3_simplified_q.common.latent_cache import LatentCacheReplayBuffer
 from sb3_simplified_q.simplified_q.policies import make_feature_trunk
 
-#: The paper's update (CQL penalty, beta 0.2, 3-step returns): what "auto" gives with demos, set here explicitly
-PAPER: dict = {"cql_alpha": 1.0, "ntk_coef": 0.2, "n_steps": 3}
+#: The paper's update (CQL penalty, beta 0.2, 3-step returns, no target critic): what "auto" gives with demos, set here
+#: explicitly (the benchmark calls train() without learn(), where "auto" would keep SAC's target critic)
+PAPER: dict = {"cql_alpha": 1.0, "ntk_coef": 0.2, "n_steps": 3, "use_target_network": False}
 CPU_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_tile", "amx_bf16")
 
 
@@ -282,7 +283,7 @@ def main() -> None:
         block = {name: 60 * t for name, t in times.items()}
         print(
             f"[c] paper block, 60 updates at batch {batch}, actor 64x64 tanh, twin critics 2048x2048 ReLU: "
-            f"frozen + cache {block['frozen-cache']:.1f} s fp32, {block['frozen-cache-bf16']:.1f} s bf16 (target < 5 s); "
+            f"frozen + cache {block['frozen-cache']:.1f} s fp32, {block['frozen-cache-bf16']:.1f} s bf16 (target: 10 s on 1 thread, 6 s on 2); "
             f"E2E {block['e2e']:.0f} s fp32, {block['e2e-bf16']:.0f} s bf16 (scaled from {args.e2e_updates} updates)"
         )
         work = 60 * paper_block_gflop()

@@ -369,6 +369,31 @@ def test_actor_gradient_and_learned_entropy_coefficient(monkeypatch):
     assert all(param.requires_grad for param in model.critic.parameters())
 
 
+def test_actor_sees_a_batch_renorm_critic_in_evaluation_mode(monkeypatch):
+    """
+    With a batch-renormalised critic the actor's loss uses the critic's running statistics (evaluation mode, as CrossQ),
+    and the critic is back in training mode after the step; a critic without normalisation is never switched.
+    """
+    model = make_model(policy_kwargs=dict(net_arch=[8, 8], critic_norm="batch"))
+    assert model._critic_has_modes
+    batch = fixed_batch()
+    actor_before = one_update(model, monkeypatch, batch)["actor"]
+    assert model.critic.training
+    actions = actor_before(batch.observations, deterministic=True)
+    critic = copy.deepcopy(model.critic)
+    with th.no_grad():
+        critic.set_training_mode(False)
+        q_eval = q_values(critic, batch.observations, actions).min(dim=0).values
+        critic.set_training_mode(True)
+        q_train = q_values(critic, batch.observations, actions).min(dim=0).values
+    log_prob = known_log_prob(batch.observations)
+    ent_coef = model.logger.name_to_value["train/ent_coef"]
+    expected = (ent_coef * log_prob - q_eval).mean().item()
+    assert model.logger.name_to_value["train/actor_loss"] == pytest.approx(expected, rel=1e-4)
+    assert abs((ent_coef * log_prob - q_train).mean().item() - expected) > 1e-4  # the two modes differ here
+    assert not make_model()._critic_has_modes
+
+
 def robomimic_penalty(critic, batch, proposals, log_mu):
     """``sum_i mean_b [log sum_k exp(Q_i(s_b, a'_kb) - log mu_kb) - Q_i(s_b, a_b)]`` by explicit loops."""
     q_data = q_values(critic, batch.observations, batch.actions)

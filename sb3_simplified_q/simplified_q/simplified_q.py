@@ -341,6 +341,12 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         self.batch_norm_stats_target = (
             get_parameters_by_name(self.critic_target, stats_names) if self.critic_target is not None else []
         )
+        #: Whether the critic's output depends on its training mode (batch norm, batch renorm, dropout): only then does
+        #: the actor's pass switch it to evaluation mode (a switch walks every submodule, a cost on each update)
+        mode_dependent = (th.nn.modules.batchnorm._BatchNorm, th.nn.modules.dropout._DropoutNd)
+        self._critic_has_modes = len(self.batch_norm_stats) > 0 or any(
+            isinstance(module, mode_dependent) for module in self.critic.modules()
+        )
         if self.target_entropy == "auto":
             self.target_entropy = float(-np.prod(self.action_space.shape).astype(np.float32))  # type: ignore[union-attr]
         else:
@@ -570,7 +576,8 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
 
             # Actor: batch-normalised critics are evaluated with their running statistics, as in CrossQ;
             # the critic's weights are frozen so that the backward pass computes no gradient it would throw away
-            self.critic.set_training_mode(False)
+            if self._critic_has_modes:
+                self.critic.set_training_mode(False)
             with _requires_grad(self._critic_head_parameters, False):
                 q_pi = self.critic.q_and_features(embedding.detach(), actions_pi)[0].min(dim=0).values.unsqueeze(-1)
                 actor_loss = (ent_coef * log_prob - q_pi).mean()
@@ -581,7 +588,8 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
                     actor_loss = actor_loss + self.actor_bc_coef * q_pi.abs().mean().detach() * bc_loss
                 self.actor.optimizer.zero_grad()
                 actor_loss.backward()
-            self.critic.set_training_mode(True)
+            if self._critic_has_modes:
+                self.critic.set_training_mode(True)
             self.actor.optimizer.step()
 
             if self.critic_target is not None and self._n_updates % self.target_update_interval == 0:
