@@ -283,7 +283,8 @@ def main() -> None:
         block = {name: 60 * t for name, t in times.items()}
         print(
             f"[c] paper block, 60 updates at batch {batch}, actor 64x64 tanh, twin critics 2048x2048 ReLU: "
-            f"frozen + cache {block['frozen-cache']:.1f} s fp32, {block['frozen-cache-bf16']:.1f} s bf16 (target: 10 s on 1 thread, 6 s on 2); "
+            f"frozen + cache {block['frozen-cache']:.1f} s fp32, {block['frozen-cache-bf16']:.1f} s bf16 "
+            f"(target: 10 s on 1 thread, 6 s on 2); "
             f"E2E {block['e2e']:.0f} s fp32, {block['e2e-bf16']:.0f} s bf16 (scaled from {args.e2e_updates} updates)"
         )
         work = 60 * paper_block_gflop()
