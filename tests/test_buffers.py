@@ -476,3 +476,156 @@ def test_vec_normalize_with_box_observations():
     expected = (obs - env.obs_rms.mean) / np.sqrt(env.obs_rms.var + env.epsilon)
     assert np.allclose(batch.observations.numpy(), expected, atol=1e-5)
     assert np.allclose(batch.rewards.numpy(), env.normalize_reward(np.ones(1)), atol=1e-5)
+
+
+class DictBoxEnv(gym.Env):
+    """A Dict-observation env with an image and a vector key and Box actions (for VecNormalize)."""
+
+    observation_space = spaces.Dict(
+        {"img": spaces.Box(0, 255, IMG_SHAPE, np.uint8), "vec": spaces.Box(-np.inf, np.inf, (2,), np.float32)}
+    )
+    action_space = ACTION_SPACE
+
+    def reset(self, *, seed=None, options=None):
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        return self.observation_space.sample(), 0.0, False, False, {}
+
+
+def test_vec_normalize_with_dict_observations():
+    """``DictDemoReplayBuffer.sample`` passes its VecNormalize env on: the vector key is normalized, the image is not."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    env = VecNormalize(DummyVecEnv([DictBoxEnv]), norm_obs_keys=["vec"])
+    env.obs_rms["vec"].mean, env.obs_rms["vec"].var = np.array([1.0, -1.0]), np.array([4.0, 9.0])
+    buffer = DictDemoReplayBuffer(10, env.observation_space, env.action_space, device="cpu", n_steps=1)
+    obs = {"vec": np.array([[3.0, 2.0]], np.float32), "img": np.full((1, *IMG_SHAPE), 7, np.uint8)}
+    buffer.add(obs, obs, np.zeros((1, 2)), np.ones(1), [False], [{}])
+    batch = buffer.sample(2, env=env)
+    expected = (obs["vec"] - env.obs_rms["vec"].mean) / np.sqrt(env.obs_rms["vec"].var + env.epsilon)
+    for observations in (batch.observations, batch.next_observations):
+        assert np.allclose(observations["vec"].numpy(), expected, atol=1e-5)
+        assert (observations["img"].numpy() == 7).all()
+    assert np.allclose(batch.rewards.numpy(), env.normalize_reward(np.ones(1)), atol=1e-5)
+
+
+def test_dict_buffer_defaults_and_errors():
+    """The documented defaults of ``DictDemoReplayBuffer`` (the same as ``DemoReplayBuffer``'s) and its space check."""
+    from stable_baselines3.common.utils import get_device
+
+    space = make_space(True)
+    buffer = DictDemoReplayBuffer(7, space, ACTION_SPACE)
+    box = DemoReplayBuffer(7, make_space(False), ACTION_SPACE)
+    for b in (buffer, box):
+        assert (b.n_steps, b.gamma, b.demo_ratio) == (3, 0.99, 0.5)
+        assert b.self_imitation is True and b.augment_offline is True and b.augment_online is False
+        assert b.handle_timeout_termination is True and b.optimize_memory_usage is False
+        assert b.buffer_size == 7 and b.demo_buffer_size == 7 and b.n_envs == 1
+        assert b.device == get_device("auto")
+    assert DictDemoReplayBuffer(8, space, ACTION_SPACE, n_envs=2).buffer_size == 4
+    with pytest.raises(ValueError, match="DictDemoReplayBuffer needs a Dict observation space"):
+        DictDemoReplayBuffer(7, make_space(False), ACTION_SPACE)
+
+
+@pytest.mark.parametrize("n_envs", [1, 2])
+def test_add_keeps_each_action_component_and_float32_rewards(n_envs):
+    """Every component of each env's action is stored (not broadcast from the first); rewards are stored as float32."""
+    buffer = make_buffer(False, 10, n_envs=n_envs, n_steps=1)
+    actions = np.array([[0.25, -0.75], [-0.5, 0.125]][:n_envs], dtype=np.float32)
+    rewards = np.array([0.1, 0.2][:n_envs], dtype=np.float64)
+    buffer.add(
+        make_obs(np.arange(n_envs), False),
+        make_obs(np.arange(n_envs) + 10, False),
+        actions,
+        rewards,
+        np.zeros(n_envs, bool),
+        [{}] * n_envs,
+    )
+    np.testing.assert_array_equal(buffer.actions[0], actions)
+    assert buffer.rewards.dtype == np.float32
+    np.testing.assert_array_equal(buffer.rewards[0], rewards.astype(np.float32))
+    batch = buffer.sample(16)
+    for i, obs_id in enumerate(obs_ids(batch.observations)):
+        np.testing.assert_array_equal(batch.actions[i].numpy(), actions[obs_id])
+
+
+def test_episode_end_without_infos_is_a_termination():
+    """An episode end with no info (empty ``infos``, or no ``TimeLimit.truncated`` key) is a true termination."""
+    for infos in ([], [{}]):
+        buffer = make_buffer(False, 10, n_steps=3, gamma=0.9)
+        buffer.add(make_obs([1], False), make_obs([2], False), np.zeros((1, 2)), np.ones(1), np.array([False]), infos)
+        buffer.add(make_obs([2], False), make_obs([3], False), np.zeros((1, 2)), np.ones(1), np.array([True]), infos)
+        assert buffer.dones[:2, 0].tolist() == [0, 1] and buffer.timeouts[:2, 0].tolist() == [0, 0]
+        batch = buffer.sample(32)
+        for i, obs_id in enumerate(obs_ids(batch.observations)):
+            assert batch.dones[i, 0].item() == 1.0  # both transitions' returns end at the termination
+            assert batch.rewards[i, 0].item() == pytest.approx(1.0 if obs_id == 2 else 1.9)
+
+
+def store(capacity: int):
+    from sb3_simplified_q.common.buffers import EpisodeStore
+
+    return EpisodeStore(capacity, 1, {"x": (1,)}, {"x": np.dtype(np.float32)}, action_dim=1, preallocate=False)
+
+
+def write(episode_store, ids, end: bool) -> None:
+    """Append ``len(ids) - 1`` transitions whose frames are ``ids`` to lane 0."""
+    k = len(ids) - 1
+    frames = {"x": np.asarray(ids, np.float32).reshape(-1, 1)}
+    episode_store.write(0, frames, np.zeros((k, 1)), np.ones(k), np.zeros(k, bool), end=end)
+
+
+def sampled_frames(episode_store, n: int = 400) -> set:
+    np.random.seed(0)
+    slots, lanes = episode_store.sample_indices(n)
+    return set(episode_store.frames["x"][slots, lanes, 0].tolist())
+
+
+def test_truncate_in_the_last_slot_wraps_the_store():
+    """Truncating an episode whose pending frame is in the last slot wraps the lane: every transition stays sampleable."""
+    s = store(4)
+    write(s, [1, 2, 3, 4], end=False)  # slots 0-2 hold transitions, slot 3 the pending frame
+    assert not s.wrapped and s.pos[0] == 3
+    s.truncate(0)
+    assert s.wrapped and s.pos[0] == 0 and not s.running[0]
+    assert sampled_frames(s) == {1, 2, 3}
+
+
+def test_truncate_keeps_the_store_wrapped():
+    """A truncation early in a lane after it wrapped keeps sampling the older transitions above the write position."""
+    s = store(6)
+    write(s, [1, 2, 3, 4, 5, 6], end=True)  # 5 transitions in slots 0-4, the final frame in slot 5: wrapped
+    assert s.wrapped and s.pos[0] == 0
+    write(s, [10, 11], end=False)  # overwrites slots 0-1 (the pending frame in 1)
+    s.truncate(0)
+    assert s.wrapped and s.pos[0] == 2
+    assert sampled_frames(s) == {10, 3, 4, 5}
+
+
+def test_last_episode_at_the_capacity_boundary():
+    """An episode of ``capacity - 1`` steps (``capacity`` frames) is returned whole; one step longer is not."""
+    s = store(5)
+    write(s, [1, 2, 3, 4, 5], end=True)
+    frames, actions, rewards, terminals = s.last_episode(0)
+    assert frames["x"][:, 0].tolist() == [1, 2, 3, 4, 5] and len(actions) == len(rewards) == len(terminals) == 4
+    s = store(5)
+    write(s, [1, 2, 3], end=False)
+    write(s, [3, 4, 5, 6], end=True)  # 5 steps: its first frame was overwritten by its final one
+    assert s.episode_length[0] == 5 and s.last_episode(0) is None
+    s = store(5)
+    write(s, [1, 2, 3, 4], end=False)
+    write(s, [4, 5, 6, 7], end=True)  # 6 steps
+    assert s.last_episode(0) is None
+
+
+@pytest.mark.parametrize("length, imitated", [(5, True), (6, False)])
+def test_self_imitation_at_the_demo_store_capacity(length, imitated):
+    """A successful episode is imitated if its ``length + 1`` frames fit in the demo store, and skipped otherwise."""
+    buffer = make_buffer(False, 50, n_steps=1, demo_buffer_size=6)
+    for t in range(length):
+        done = np.array([t == length - 1])
+        buffer.add(
+            make_obs([t], False), make_obs([t + 1], False), np.zeros((1, 2)), np.ones(1), done, [{"is_success": bool(done[0])}]
+        )
+    assert buffer.n_self_imitated == int(imitated) and buffer.demo_size() == (length if imitated else 0)
