@@ -526,6 +526,11 @@ def test_dict_buffer_defaults_and_errors():
     assert DictDemoReplayBuffer(8, space, ACTION_SPACE, n_envs=2).buffer_size == 4
     with pytest.raises(ValueError, match="DictDemoReplayBuffer needs a Dict observation space"):
         DictDemoReplayBuffer(7, make_space(False), ACTION_SPACE)
+    with pytest.raises(ValueError, match=r"DemoReplayBuffer needs a Box observation space \(use DictDemoReplayBuffer\)"):
+        DemoReplayBuffer(7, space, ACTION_SPACE)
+    # the device argument reaches the buffer (a device that "auto" never picks)
+    assert DictDemoReplayBuffer(7, space, ACTION_SPACE, device="meta").device.type == "meta"
+    assert DemoReplayBuffer(7, make_space(False), ACTION_SPACE, device="meta").device.type == "meta"
 
 
 @pytest.mark.parametrize("n_envs", [1, 2])
