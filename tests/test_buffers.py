@@ -634,3 +634,56 @@ def test_self_imitation_at_the_demo_store_capacity(length, imitated):
             make_obs([t], False), make_obs([t + 1], False), np.zeros((1, 2)), np.ones(1), done, [{"is_success": bool(done[0])}]
         )
     assert buffer.n_self_imitated == int(imitated) and buffer.demo_size() == (length if imitated else 0)
+
+
+def demo_episode(length: int, dict_obs: bool = True, keys: tuple[str, str] = ("img", "vec")) -> Episode:
+    obs = make_obs(np.arange(length), dict_obs, 1.0)
+    next_obs = make_obs(np.arange(1, length + 1), dict_obs, 1.0)
+    if dict_obs:
+        obs, next_obs = ({keys[0]: o["img"], keys[1]: o["vec"]} for o in (obs, next_obs))
+    else:
+        obs, next_obs = {"obs": obs}, {"obs": next_obs}
+    return Episode(obs, next_obs, np.zeros((length, 2), np.float32), np.ones(length, np.float32), np.zeros(length, bool))
+
+
+def test_add_demos_renames_keys_and_names_its_source():
+    """``add_demos`` applies ``key_map`` and names ``source`` (default ``<memory>``) in its errors."""
+    buffer = make_buffer(True, 50, n_steps=1)
+    renamed = DemoDataset([demo_episode(4, keys=("camera", "state"))])
+    assert buffer.add_demos(renamed, key_map={"camera": "img", "state": "vec"}) == 4
+    assert buffer.demo_size() == 4
+    with pytest.raises(DemoDataError, match=r"^demos\.hdf5: .*camera"):
+        buffer.add_demos(renamed, source="demos.hdf5")
+    with pytest.raises(DemoDataError, match=r"^<memory>: .*camera"):
+        buffer.add_demos(renamed)
+
+
+@pytest.mark.parametrize("length, fits", [(5, True), (6, False)])
+def test_add_demos_at_the_demo_store_capacity(length, fits):
+    """An episode of ``length`` steps needs ``length + 1`` slots; one that does not fit is refused with the sizes."""
+    buffer = make_buffer(True, 50, n_steps=1, demo_buffer_size=6)
+    dataset = DemoDataset([demo_episode(length)])
+    if fits:
+        assert buffer.add_demos(dataset, source="d.hdf5") == length and buffer.demo_size() == length
+    else:
+        with pytest.raises(DemoDataError, match=r"^d\.hdf5: an episode of 6 steps does not fit in a demo store of 6$"):
+            buffer.add_demos(dataset, source="d.hdf5")
+        assert buffer.demo_size() == 0
+
+
+def test_sample_indices_are_uniform_over_the_valid_slots():
+    """Rejection sampling redraws every rejected slot and lane independently, over all slots: uniform over the valid ones."""
+    from sb3_simplified_q.common.buffers import EpisodeStore
+
+    s = EpisodeStore(100, 2, {"x": (1,)}, {"x": np.dtype(np.float32)}, action_dim=1, preallocate=True)
+    ids = np.arange(51, dtype=np.float32).reshape(-1, 1)
+    s.write(0, {"x": ids}, np.zeros((50, 1)), np.ones(50), np.zeros(50, bool), end=True)  # lane 0: slots 0-49
+    s.write(1, {"x": ids[:11] + 100}, np.zeros((10, 1)), np.ones(10), np.zeros(10, bool), end=True)  # lane 1: 0-9
+    np.random.seed(3)
+    slots, lanes = s.sample_indices(24_000)
+    assert s.valid[slots, lanes].all()
+    counts = np.zeros((100, 2), np.int64)
+    np.add.at(counts, (slots, lanes), 1)
+    valid_counts = counts[s.valid[:100]]
+    # 60 valid transitions, 400 draws each expected (binomial sd about 20)
+    assert len(valid_counts) == 60 and valid_counts.min() > 300 and valid_counts.max() < 500
