@@ -499,6 +499,7 @@ def test_vec_normalize_with_dict_observations():
 
     env = VecNormalize(DummyVecEnv([DictBoxEnv]), norm_obs_keys=["vec"])
     env.obs_rms["vec"].mean, env.obs_rms["vec"].var = np.array([1.0, -1.0]), np.array([4.0, 9.0])
+    env.ret_rms.var = np.array(4.0)  # rewards are divided by 2
     buffer = DictDemoReplayBuffer(10, env.observation_space, env.action_space, device="cpu", n_steps=1)
     obs = {"vec": np.array([[3.0, 2.0]], np.float32), "img": np.full((1, *IMG_SHAPE), 7, np.uint8)}
     buffer.add(obs, obs, np.zeros((1, 2)), np.ones(1), [False], [{}])
@@ -507,7 +508,16 @@ def test_vec_normalize_with_dict_observations():
     for observations in (batch.observations, batch.next_observations):
         assert np.allclose(observations["vec"].numpy(), expected, atol=1e-5)
         assert (observations["img"].numpy() == 7).all()
-    assert np.allclose(batch.rewards.numpy(), env.normalize_reward(np.ones(1)), atol=1e-5)
+    assert np.allclose(batch.rewards.numpy(), 0.5, atol=1e-4)
+
+
+def test_sampling_an_empty_store_names_it():
+    """Sampling with nothing to sample says which store is empty."""
+    buffer = make_buffer(False, 10)
+    with pytest.raises(ValueError, match=r"^Cannot sample: the demo store is empty$"):
+        buffer.sample(4, offline=True)
+    with pytest.raises(ValueError, match=r"^Cannot sample: the buffer is empty$"):
+        buffer.sample(4)
 
 
 def test_dict_buffer_defaults_and_errors():
@@ -595,6 +605,10 @@ def test_truncate_in_the_last_slot_wraps_the_store():
     s.truncate(0)
     assert s.wrapped and s.pos[0] == 0 and not s.running[0]
     assert sampled_frames(s) == {1, 2, 3}
+    s = store(4)
+    write(s, [1, 2, 3], end=False)  # pending frame in slot 2: the truncation ends it there, the lane has not wrapped
+    s.truncate(0)
+    assert not s.wrapped and s.pos[0] == 3 and sampled_frames(s) == {1, 2}
 
 
 def test_truncate_keeps_the_store_wrapped():
