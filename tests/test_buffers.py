@@ -3,6 +3,7 @@ import pickle
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch as th
 from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.envs import SimpleMultiObsEnv
@@ -701,3 +702,67 @@ def test_sample_indices_are_uniform_over_the_valid_slots():
     valid_counts = counts[s.valid[:100]]
     # 60 valid transitions, 400 draws each expected (binomial sd about 20)
     assert len(valid_counts) == 60 and valid_counts.min() > 300 and valid_counts.max() < 500
+
+
+def test_store_and_setup_errors_name_the_problem():
+    """The checks of the store and of the buffers' arguments say what is wrong."""
+    with pytest.raises(ValueError, match="An episode store needs at least 2 slots per lane, got 1"):
+        store(1)
+    s = store(4)
+    with pytest.raises(ValueError, match="4 transitions do not fit in a store of 4 slots per lane"):
+        write(s, [1, 2, 3, 4, 5], end=True)
+    write(s, [1, 2, 3, 4], end=True)  # 3 transitions, 4 frames: fits
+    with pytest.raises(ValueError, match="Demo replay buffers need a Box action space, got Discrete"):
+        DemoReplayBuffer(10, make_space(False), spaces.Discrete(3))
+    for ratio in (1.5, -0.1):
+        with pytest.raises(ValueError, match=rf"demo_ratio must be in \[0, 1\], got {ratio}"):
+            make_buffer(False, 10, demo_ratio=ratio)
+    with pytest.raises(ValueError, match="n_steps must be at least 1, got 0"):
+        make_buffer(False, 10, n_steps=0)
+
+
+def test_fresh_buffer_allocates_nothing_and_stores_float32_actions():
+    """A new buffer holds no array rows (they grow with the data), one demo lane, float32 actions, no demo count yet."""
+    buffer = make_buffer(True, 10**6, n_envs=2, demo_buffer_size=2)
+    assert buffer.nbytes == 0 and buffer.demo_buffer_size == 2
+    assert buffer.last_demo_count == 0 and buffer.n_self_imitated == 0
+    buffer.add(make_obs([1, 2], True), make_obs([3, 4], True), np.ones((2, 2)), np.ones(2), np.zeros(2, bool), [{}, {}])
+    assert buffer.actions.dtype == np.float32 and buffer.actions.shape[1:] == (2, 2)
+    buffer.add_demos(DemoDataset([demo_episode(1)]))
+    assert buffer.demo.frames["img"].shape[1] == 1 and buffer.demo_size() == 1
+
+
+def test_sampled_tensors_are_float32_on_the_buffer_device():
+    """Every sampled tensor but the images is float32, on the buffer's device, also with one row from a store."""
+    buffer = make_buffer(True, 10, n_steps=2)
+    buffer.add(make_obs([1], True), make_obs([2], True), np.ones((1, 2)), np.ones(1), np.array([True]), [{}])
+    buffer.add_demos(DemoDataset([demo_episode(3)]))
+    batch = buffer.sample(2)  # demo_ratio 0.5: exactly one demo row and one online row
+    assert buffer.last_demo_count == 1
+    assert obs_ids(batch.observations).tolist()[1] == 1 and batch.observations["vec"][:, 1].tolist() == [1.0, 0.0]
+    for tensor in (batch.actions, batch.rewards, batch.dones, batch.discounts, batch.observations["vec"]):
+        assert tensor.dtype == th.float32
+    meta = DictDemoReplayBuffer(10, make_space(True), ACTION_SPACE, device="meta", n_steps=1)
+    meta.add(make_obs([1], True), make_obs([2], True), np.ones((1, 2)), np.ones(1), np.array([True]), [{}])
+    assert meta.sample(2).rewards.device.type == "meta"
+
+
+def test_augmentation_shifts_channel_last_images_spatially():
+    """Demo augmentation shifts channel-last images along height and width, never across channels."""
+    space = spaces.Dict({"img": spaces.Box(0, 255, (8, 8, 3), np.uint8), "vec": spaces.Box(-np.inf, np.inf, (2,), np.float32)})
+    buffer = DictDemoReplayBuffer(10, space, ACTION_SPACE, device="cpu", n_steps=1, augment_offline=True)
+    pattern = np.broadcast_to(np.array([10, 50, 90], np.uint8), (8, 8, 3))
+    ramp = (np.arange(8, dtype=np.uint8)[:, None, None] * np.ones((8, 8, 3), np.uint8)) + pattern  # rows differ
+    frames = np.stack([ramp] * 5)
+    obs = {"img": frames[:-1], "vec": np.zeros((4, 2), np.float32)}
+    next_obs = {"img": frames[1:], "vec": np.zeros((4, 2), np.float32)}
+    episode = Episode(obs, next_obs, np.zeros((4, 2), np.float32), np.zeros(4, np.float32), np.zeros(4, bool))
+    buffer.add_demos(DemoDataset([episode]))
+    set_random_seed(0)
+    batch = buffer.sample(64, offline=True)
+    for images in (batch.observations["img"], batch.next_observations["img"]):
+        images = images.numpy().astype(np.int64)
+        # each pixel keeps its three channel values (10, 50, 90 above its row's offset), and some rows moved
+        np.testing.assert_array_equal(images[..., 1] - images[..., 0], 40)
+        np.testing.assert_array_equal(images[..., 2] - images[..., 1], 40)
+        assert (images[:, :, 0, 0] != ramp[None, :, 0, 0]).any()
