@@ -747,13 +747,16 @@ def test_sampled_tensors_are_float32_on_the_buffer_device():
     assert meta.sample(2).rewards.device.type == "meta"
 
 
-def test_augmentation_shifts_channel_last_images_spatially():
-    """Demo augmentation shifts channel-last images along height and width, never across channels."""
-    space = spaces.Dict({"img": spaces.Box(0, 255, (8, 8, 3), np.uint8), "vec": spaces.Box(-np.inf, np.inf, (2,), np.float32)})
+@pytest.mark.parametrize("channels_first", [False, True])
+def test_augmentation_shifts_images_spatially(channels_first):
+    """Demo augmentation shifts images along height and width, never across channels, in either layout."""
+    shape = (3, 8, 8) if channels_first else (8, 8, 3)
+    space = spaces.Dict({"img": spaces.Box(0, 255, shape, np.uint8), "vec": spaces.Box(-np.inf, np.inf, (2,), np.float32)})
     buffer = DictDemoReplayBuffer(10, space, ACTION_SPACE, device="cpu", n_steps=1, augment_offline=True)
-    pattern = np.broadcast_to(np.array([10, 50, 90], np.uint8), (8, 8, 3))
-    ramp = (np.arange(8, dtype=np.uint8)[:, None, None] * np.ones((8, 8, 3), np.uint8)) + pattern  # rows differ
-    frames = np.stack([ramp] * 5)
+    # channel c holds 10 + 40 c plus the row index: rows differ, channels keep a fixed difference of 40
+    ramp = np.arange(8, dtype=np.uint8)[:, None, None] + np.array([10, 50, 90], np.uint8) * np.ones((8, 8, 3), np.uint8)
+    image = ramp.transpose(2, 0, 1) if channels_first else ramp
+    frames = np.stack([image] * 5)
     obs = {"img": frames[:-1], "vec": np.zeros((4, 2), np.float32)}
     next_obs = {"img": frames[1:], "vec": np.zeros((4, 2), np.float32)}
     episode = Episode(obs, next_obs, np.zeros((4, 2), np.float32), np.zeros(4, np.float32), np.zeros(4, bool))
@@ -762,7 +765,7 @@ def test_augmentation_shifts_channel_last_images_spatially():
     batch = buffer.sample(64, offline=True)
     for images in (batch.observations["img"], batch.next_observations["img"]):
         images = images.numpy().astype(np.int64)
-        # each pixel keeps its three channel values (10, 50, 90 above its row's offset), and some rows moved
+        images = images.transpose(0, 2, 3, 1) if channels_first else images  # (B, H, W, C)
         np.testing.assert_array_equal(images[..., 1] - images[..., 0], 40)
         np.testing.assert_array_equal(images[..., 2] - images[..., 1], 40)
-        assert (images[:, :, 0, 0] != ramp[None, :, 0, 0]).any()
+        assert (images[:, :, 0, 0] != ramp[None, :, 0, 0]).any()  # some rows moved
