@@ -172,3 +172,42 @@ def test_bc_learn_passes_callback_log_interval_and_progress_bar(tmp_path, capsys
     rows = (tmp_path / "progress.csv").read_text().strip().splitlines()
     assert len(rows) - 1 == 2  # dumps after steps 3 and 6
     assert "offline" in capsys.readouterr().err
+
+
+def test_bc_defaults_and_arguments_reach_the_model(tmp_path):
+    """BC's documented defaults, and each constructor argument arrives where SB3 keeps it."""
+    from gymnasium import spaces
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from sb3_simplified_q.common.buffers import DemoReplayBuffer
+
+    env = ChainEnv()
+    model = BC("MlpPolicy", env)
+    assert (model.learning_rate, model.buffer_size, model.batch_size) == (3e-4, 1_000_000, 512)
+    assert model._stats_window_size == 100 and model.verbose == 0 and model.learning_starts == 0
+    assert model.replay_buffer_class is DemoReplayBuffer and model._offline_steps_done == 0
+    assert model.demo_paths is None and model.demo_filter_key is None and model.demo_key_map is None
+    model = BC(
+        "MlpPolicy",
+        make_vec_env(ChainEnv, n_envs=2),
+        buffer_size=77,
+        batch_size=9,
+        replay_buffer_kwargs=dict(demo_ratio=0.25),
+        demo_filter_key="train",
+        demo_key_map={"a": "b"},
+        stats_window_size=7,
+        tensorboard_log=str(tmp_path),
+        policy_kwargs=dict(net_arch=[5]),
+        verbose=1,
+        seed=3,
+        device="cpu",
+    )
+    assert (model.buffer_size, model.batch_size, model._stats_window_size, model.verbose, model.seed) == (77, 9, 7, 1, 3)
+    assert model.replay_buffer.demo_ratio == 0.25 and model.replay_buffer.n_envs == 2
+    assert model.policy_kwargs["net_arch"] == [5] and model.tensorboard_log == str(tmp_path)
+    assert model.demo_filter_key == "train" and model.demo_key_map == {"a": "b"}
+    with_demos = BC("MlpPolicy", env, demos=_bc_demos(env), batch_size=8, device="cpu")
+    assert with_demos.replay_buffer.demo_size() > 0
+    with pytest.raises(AssertionError, match="action space"):
+        BC("MlpPolicy", "CartPole-v1")
+    assert spaces.Box is model.action_space.__class__
