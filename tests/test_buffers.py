@@ -10,7 +10,7 @@ from stable_baselines3.common.envs import SimpleMultiObsEnv
 from stable_baselines3.common.utils import set_random_seed
 
 from sb3_simplified_q.common.augment import random_shift
-from sb3_simplified_q.common.buffers import DemoReplayBuffer, DictDemoReplayBuffer
+from sb3_simplified_q.common.buffers import DemoReplayBuffer, DictDemoReplayBuffer, EpisodeStore
 from sb3_simplified_q.common.datasets import DemoDataError, DemoDataset, Episode
 
 IMG_SHAPE = (3, 8, 8)
@@ -579,17 +579,16 @@ def test_episode_end_without_infos_is_a_termination():
             assert batch.rewards[i, 0].item() == pytest.approx(1.0 if obs_id == 2 else 1.9)
 
 
-def store(capacity: int):
-    from sb3_simplified_q.common.buffers import EpisodeStore
+def store(capacity: int, n_lanes: int = 1, preallocate: bool = False) -> EpisodeStore:
+    """An episode store of scalar frames ``x`` and 1-d actions."""
+    return EpisodeStore(capacity, n_lanes, {"x": (1,)}, {"x": np.dtype(np.float32)}, action_dim=1, preallocate=preallocate)
 
-    return EpisodeStore(capacity, 1, {"x": (1,)}, {"x": np.dtype(np.float32)}, action_dim=1, preallocate=False)
 
-
-def write(episode_store, ids, end: bool) -> None:
-    """Append ``len(ids) - 1`` transitions whose frames are ``ids`` to lane 0."""
+def write(episode_store, ids, end: bool, lane: int = 0) -> None:
+    """Append ``len(ids) - 1`` transitions whose frames are ``ids`` (reward 1, no termination) to a lane."""
     k = len(ids) - 1
     frames = {"x": np.asarray(ids, np.float32).reshape(-1, 1)}
-    episode_store.write(0, frames, np.zeros((k, 1)), np.ones(k), np.zeros(k, bool), end=end)
+    episode_store.write(lane, frames, np.zeros((k, 1)), np.ones(k), np.zeros(k, bool), end=end)
 
 
 def sampled_frames(episode_store, n: int = 400) -> set:
@@ -688,12 +687,9 @@ def test_add_demos_at_the_demo_store_capacity(length, fits):
 
 def test_sample_indices_are_uniform_over_the_valid_slots():
     """Rejection sampling redraws every rejected slot and lane independently, over all slots: uniform over the valid ones."""
-    from sb3_simplified_q.common.buffers import EpisodeStore
-
-    s = EpisodeStore(100, 2, {"x": (1,)}, {"x": np.dtype(np.float32)}, action_dim=1, preallocate=True)
-    ids = np.arange(51, dtype=np.float32).reshape(-1, 1)
-    s.write(0, {"x": ids}, np.zeros((50, 1)), np.ones(50), np.zeros(50, bool), end=True)  # lane 0: slots 0-49
-    s.write(1, {"x": ids[:11] + 100}, np.zeros((10, 1)), np.ones(10), np.zeros(10, bool), end=True)  # lane 1: 0-9
+    s = store(100, n_lanes=2, preallocate=True)
+    write(s, np.arange(51), end=True)  # lane 0: slots 0-49
+    write(s, np.arange(11) + 100, end=True, lane=1)  # lane 1: slots 0-9
     np.random.seed(3)
     slots, lanes = s.sample_indices(24_000)
     assert s.valid[slots, lanes].all()

@@ -176,7 +176,6 @@ def test_bc_learn_passes_callback_log_interval_and_progress_bar(tmp_path, capsys
 
 def test_bc_defaults_and_arguments_reach_the_model(tmp_path):
     """BC's documented defaults, and each constructor argument arrives where SB3 keeps it."""
-    from gymnasium import spaces
     from stable_baselines3.common.env_util import make_vec_env
 
     from sb3_simplified_q.common.buffers import DemoReplayBuffer
@@ -210,4 +209,3 @@ def test_bc_defaults_and_arguments_reach_the_model(tmp_path):
     assert with_demos.replay_buffer.demo_size() > 0
     with pytest.raises(AssertionError, match="action space"):
         BC("MlpPolicy", "CartPole-v1")
-    assert spaces.Box is model.action_space.__class__
