@@ -1,0 +1,406 @@
+"""
+How ``SimplifiedQ`` is built: its documented defaults, where each constructor argument arrives, the errors on bad
+arguments (whole messages), ``_setup_model``'s choices, the ``"auto"`` resolution, the arguments ``learn()`` passes
+on, and what ``save`` stores. Small and fast: no test here trains for more than a few steps.
+"""
+
+import re
+import warnings
+import zipfile
+
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.noise import NormalActionNoise
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.type_aliases import TrainFrequencyUnit
+
+from sb3_simplified_q import SimplifiedQ
+from sb3_simplified_q.common.buffers import DemoReplayBuffer, DictDemoReplayBuffer
+from sb3_simplified_q.simplified_q import simplified_q as sq_module
+from tests.conftest import ChainEnv, DictImageEnv, chain_demos
+
+TINY = dict(policy_kwargs=dict(net_arch=[8]), device="cpu")
+
+
+def full(message: str) -> str:
+    """A pattern that matches exactly ``message`` (``pytest.raises`` searches, so a changed message still matches)."""
+    return f"^{re.escape(message)}$"
+
+
+def test_defaults_are_the_documented_ones():
+    env = ChainEnv(n_states=3, action_dim=2)
+    model = SimplifiedQ("MlpPolicy", env, **TINY)
+    assert (model.learning_rate, model.buffer_size, model.learning_starts, model.batch_size) == (3e-4, 1_000_000, 0, 512)
+    assert (model.tau, model.gamma, model.gradient_steps) == (0.005, 0.99, -1)
+    assert (model.train_freq.frequency, model.train_freq.unit) == (1, TrainFrequencyUnit.EPISODE)
+    assert model.action_noise is None and model.replay_buffer_class is DemoReplayBuffer
+    assert model.optimize_memory_usage is False and model.replay_buffer_kwargs == {"n_steps": 1, "gamma": 0.99}
+    # ``"auto"`` without demos: SAC's online settings
+    assert (model.n_steps_setting, model.cql_alpha_setting, model.ntk_coef_setting) == ("auto", "auto", "auto")
+    assert (model.n_steps, model.cql_alpha, model.ntk_coef, model.replay_buffer.n_steps) == (1, 0.0, 0.0, 1)
+    assert model.use_target_network_setting == "auto" and model.use_target_network is True
+    assert model.critic_target is not None and model.policy_kwargs["use_target_network"] is True
+    # ``ent_coef="auto"`` starts at 1, ``target_entropy="auto"`` is minus the action dimension
+    assert model.ent_coef == "auto" and model.log_ent_coef.item() == 0.0 and model.target_entropy == -2.0
+    assert model.ent_coef_optimizer.param_groups[0]["lr"] == 3e-4
+    assert (model.cql_mode, model.cql_n_actions, model.cql_target_gap, model.cql_weight_lr) == ("weighted", 1, None, 1e-3)
+    assert model.log_cql_weight is None and model.cql_weight_optimizer is None
+    assert (model.ntk_mode, model.dr3_coef, model.target_update_interval) == ("gram", 0.0, 1)
+    assert model.deterministic_backup is True and model.actor_bc_coef == 0.0
+    assert (model.demo_paths, model._demo_dataset, model.demo_filter_key, model.demo_key_map) == (None, None, None, None)
+    assert (model.offline_gradient_steps, model._offline_steps_done, model.online_learning_rate) == (0, 0, None)
+    assert (model.async_learning, model.async_utd, model.async_max_lag, model.async_publish_interval) == (False, 1.0, None, 60)
+    assert (model.use_sde, model.sde_sample_freq, model.use_sde_at_warmup) == (False, -1, False)
+    assert (model._stats_window_size, model.tensorboard_log, model.verbose, model.seed) == (100, None, 0, None)
+    assert model.replay_buffer.demo_size() == 0 and model.replay_buffer.n_envs == 1
+    assert not model.has_demos() and not model._critic_has_modes
+    assert model.batch_norm_stats == [] and model.batch_norm_stats_target == []
+
+
+def test_arguments_reach_the_model(tmp_path):
+    env = make_vec_env(lambda: ChainEnv(n_states=3), n_envs=2)
+    noise = NormalActionNoise(np.zeros(1), np.ones(1))
+    model = SimplifiedQ(
+        "MlpPolicy",
+        env,
+        learning_rate=1e-3,
+        buffer_size=77,
+        learning_starts=5,
+        batch_size=9,
+        tau=0.1,
+        gamma=0.8,
+        train_freq=3,
+        gradient_steps=2,
+        action_noise=noise,
+        replay_buffer_kwargs=dict(demo_ratio=0.25),
+        optimize_memory_usage=True,
+        n_steps=4,
+        ent_coef="auto_0.25",
+        target_entropy=-0.5,
+        cql_alpha=2.0,
+        cql_mode="robomimic",
+        cql_n_actions=3,
+        cql_target_gap=5.0,
+        cql_weight_lr=0.01,
+        ntk_coef=0.3,
+        ntk_mode="cross",
+        dr3_coef=0.01,
+        use_target_network=True,
+        target_update_interval=2,
+        deterministic_backup=False,
+        actor_bc_coef=0.4,
+        demos=chain_demos(ChainEnv(n_states=3)),
+        demo_filter_key="train",
+        demo_key_map={"obs": "obs"},
+        offline_gradient_steps=7,
+        online_learning_rate=5e-5,
+        async_learning=True,
+        async_utd=0.5,
+        async_max_lag=6,
+        async_publish_interval=3,
+        stats_window_size=7,
+        tensorboard_log=str(tmp_path),
+        verbose=2,
+        seed=3,
+        device="cpu",
+        policy_kwargs=dict(net_arch=[5]),
+    )
+    assert (model.learning_rate, model.buffer_size, model.learning_starts, model.batch_size) == (1e-3, 77, 5, 9)
+    assert (model.tau, model.gamma, model.gradient_steps) == (0.1, 0.8, 2)
+    assert (model.train_freq.frequency, model.train_freq.unit) == (3, TrainFrequencyUnit.STEP)
+    assert model.action_noise is noise and model.optimize_memory_usage is True
+    assert model.replay_buffer.demo_ratio == 0.25 and model.replay_buffer.n_envs == 2
+    assert (model.n_steps, model.replay_buffer.n_steps, model.replay_buffer.gamma) == (4, 4, 0.8)
+    assert model.log_ent_coef.item() == pytest.approx(np.log(0.25)) and model.target_entropy == -0.5
+    assert (model.cql_alpha, model.cql_mode, model.cql_n_actions, model.cql_target_gap) == (2.0, "robomimic", 3, 5.0)
+    assert model.log_cql_weight.item() == 0.0 and model.cql_weight_optimizer.param_groups[0]["lr"] == 0.01
+    assert (model.ntk_coef, model.ntk_mode, model.dr3_coef, model.target_update_interval) == (0.3, "cross", 0.01, 2)
+    assert model.use_target_network is True and model.critic_target is not None
+    assert model.deterministic_backup is False and model.actor_bc_coef == 0.4
+    assert model.replay_buffer.demo_size() == 2 and model.has_demos()
+    assert (model.demo_filter_key, model.demo_key_map, model.offline_gradient_steps) == ("train", {"obs": "obs"}, 7)
+    assert model.online_lr_schedule(1.0) == 5e-5 and model.offline_lr_schedule(1.0) == 1e-3
+    assert (model.async_learning, model.async_utd, model.async_max_lag, model.async_publish_interval) == (True, 0.5, 6, 3)
+    assert (model._stats_window_size, model.tensorboard_log, model.verbose, model.seed) == (7, str(tmp_path), 2, 3)
+    assert model.policy_kwargs["net_arch"] == [5] and model.actor.latent_pi[0].out_features == 5
+    # the rest of SB3's arguments
+    sde = SimplifiedQ("MlpPolicy", ChainEnv(), use_sde=True, sde_sample_freq=4, use_sde_at_warmup=True, **TINY)
+    assert (sde.use_sde, sde.sde_sample_freq, sde.use_sde_at_warmup, sde.actor.use_sde) == (True, 4, True, True)
+    float_coef = SimplifiedQ("MlpPolicy", ChainEnv(), ent_coef=0.3, **TINY)
+    assert float_coef.ent_coef_tensor.item() == pytest.approx(0.3) and float_coef.ent_coef_optimizer is None
+    unset = SimplifiedQ("MlpPolicy", ChainEnv(), _init_setup_model=False, **TINY)
+    assert not hasattr(unset, "policy") or unset.policy is None
+    assert (unset.cql_alpha_setting, unset.ntk_coef_setting, unset.n_steps_setting) == (None, None, None)
+    assert unset.use_target_network_setting is None
+
+
+def test_in_memory_and_file_demos(tmp_path):
+    from sb3_simplified_q.common.datasets import write_robomimic_hdf5
+
+    env = ChainEnv(n_states=3)
+    demos = chain_demos(env, n_episodes=2)
+    in_memory = SimplifiedQ("MlpPolicy", env, demos=demos, **TINY)
+    assert in_memory.demo_paths is None and in_memory._demo_dataset is demos
+    path = tmp_path / "demos.hdf5"
+    write_robomimic_hdf5(path, demos)
+    from_file = SimplifiedQ("MlpPolicy", env, demos=path, **TINY)
+    assert from_file.demo_paths == [str(path)] and from_file._demo_dataset is None
+    assert from_file.replay_buffer.demo_size() == in_memory.replay_buffer.demo_size() == 4
+
+
+def test_image_observations_get_the_dict_buffer():
+    model = SimplifiedQ("MultiInputPolicy", DictImageEnv(), batch_size=8, buffer_size=50, **TINY)
+    assert model.replay_buffer_class is DictDemoReplayBuffer
+
+
+def test_policy_kwargs_cannot_set_use_target_network():
+    with pytest.raises(ValueError, match=full("use_target_network is an algorithm argument: do not set it in policy_kwargs")):
+        SimplifiedQ("MlpPolicy", ChainEnv(), policy_kwargs=dict(use_target_network=False))
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(n_steps=0), "n_steps must be 'auto' or at least 1, got 0"),
+        (dict(n_steps="three"), "n_steps must be 'auto' or at least 1, got 'three'"),
+        (dict(cql_mode="max"), "Unknown cql_mode 'max', expected one of ('weighted', 'logsumexp', 'robomimic')"),
+        (dict(ntk_mode="diag"), "Unknown ntk_mode 'diag', expected one of ('gram', 'cross')"),
+        (dict(cql_n_actions=0), "cql_n_actions must be at least 1, got 0"),
+        (
+            dict(cql_target_gap=5.0, cql_alpha=0.0),
+            "cql_target_gap needs cql_alpha > 0 (the Lagrange multiplier scales the CQL penalty)",
+        ),
+        (
+            dict(cql_mode="robomimic", use_sde=True),
+            "cql_mode='robomimic' samples the squashed Gaussian policy: it does not support use_sde",
+        ),
+        (dict(actor_bc_coef=-1.0), "Coefficients must be non-negative, got {'actor_bc_coef': -1.0}"),
+        (dict(cql_weight_lr=-1.0), "Coefficients must be non-negative, got {'cql_weight_lr': -1.0}"),
+        (dict(dr3_coef=-1.0), "Coefficients must be non-negative, got {'dr3_coef': -1.0}"),
+        (dict(tau=-0.5), "Coefficients must be non-negative, got {'tau': -0.5}"),
+        (dict(cql_alpha=-1.0), "Coefficients must be non-negative, got {'cql_alpha': -1.0}"),
+        (dict(cql_alpha=-1.0, ntk_coef=-2.0), "Coefficients must be non-negative, got {'cql_alpha': -1.0, 'ntk_coef': -2.0}"),
+        (dict(cql_alpha="on"), "cql_alpha must be a non-negative number or 'auto', got 'on'"),
+        (dict(ntk_coef="autox"), "ntk_coef must be a non-negative number or 'auto', got 'autox'"),
+        (dict(offline_gradient_steps=-1), "offline_gradient_steps must be non-negative, got -1"),
+        (dict(use_target_network="yes"), "use_target_network must be a bool or 'auto', got 'yes'"),
+        (
+            dict(async_learning=True, use_sde=True),
+            "async_learning does not support use_sde (the actor's noise would be the learner's)",
+        ),
+        (dict(async_utd=0.0), "async_utd must be positive, got 0.0"),
+        (dict(async_max_lag=-1), "async_max_lag must be non-negative or None, got -1"),
+        (dict(async_publish_interval=0), "async_publish_interval must be at least 1, got 0"),
+        (dict(ent_coef="auto_0"), "The initial value of ent_coef must be greater than 0, got 0.0"),
+        (
+            dict(actor_bc_coef=0.5, replay_buffer_class=ReplayBuffer),
+            "actor_bc_coef > 0 needs a replay buffer with a demo store (a DemoReplayBuffer)",
+        ),
+    ],
+)
+def test_bad_arguments_are_named(kwargs, message):
+    with pytest.raises(ValueError, match=full(message)):
+        SimplifiedQ("MlpPolicy", ChainEnv(), **{**TINY, **kwargs})
+
+
+@pytest.mark.parametrize(
+    "kwargs", [dict(n_steps=1), dict(cql_mode="logsumexp"), dict(ntk_mode="cross"), dict(cql_n_actions=1)]
+)
+def test_limit_values_are_accepted(kwargs):
+    """The boundaries of the checks above are valid values (and a gap with ``cql_alpha="auto"`` is allowed)."""
+    SimplifiedQ("MlpPolicy", ChainEnv(), **{**TINY, **kwargs})
+    SimplifiedQ("MlpPolicy", ChainEnv(), cql_target_gap=1.0, async_max_lag=0, async_publish_interval=1, **TINY)
+    SimplifiedQ("MlpPolicy", ChainEnv(), tau=0.0, dr3_coef=0.0, actor_bc_coef=0.0, offline_gradient_steps=0, **TINY)
+    SimplifiedQ("MlpPolicy", ChainEnv(), use_target_network=np.bool_(False), **TINY)
+
+
+def test_resolve_auto_and_checks_by_hand():
+    resolve = sq_module._resolve_auto
+    assert resolve("auto", "auto", "auto", has_demos=True) == (1.0, 0.2, 3)
+    assert resolve("auto", "auto", "auto", has_demos=False) == (0.0, 0.0, 1)
+    values = resolve(2, 0.5, 4, has_demos=True)
+    assert values == (2.0, 0.5, 4) and [type(v) for v in values] == [float, float, int]
+    assert resolve("auto", 0.5, "auto", has_demos=True) == (1.0, 0.5, 3)
+    assert resolve(0.5, "auto", 2, has_demos=False) == (0.5, 0.0, 2)
+    sq_module._check_auto(a="auto", b=0.0, c=1)  # no error
+    sq_module._check_coefficients(a=0.0, b=2.0)  # no error
+    with pytest.raises(ValueError, match=full("Coefficients must be non-negative, got {'b': -0.1}")):
+        sq_module._check_auto(a="auto", b=-0.1)
+
+
+def test_replay_buffer_arguments(recwarn):
+    env = ChainEnv(n_states=3)
+    own = SimplifiedQ("MlpPolicy", env, gamma=0.7, n_steps=2, replay_buffer_kwargs=dict(demo_ratio=0.3), **TINY)
+    assert own.replay_buffer_kwargs == {"n_steps": 2, "gamma": 0.7, "demo_ratio": 0.3} and own._buffer_takes_n_steps
+    # an n_steps of the buffer's own is kept, also when demos arrive later and "auto" resolves to 3
+    fixed = SimplifiedQ("MlpPolicy", env, replay_buffer_kwargs=dict(n_steps=2), batch_size=4, **TINY)
+    assert not fixed._buffer_takes_n_steps and fixed.replay_buffer.n_steps == 2
+    fixed.replay_buffer.add_demos(chain_demos(env))
+    fixed.learn_offline(1)
+    assert fixed.n_steps == 3 and fixed.replay_buffer.n_steps == 2
+    # SB3's buffer: nothing added to its arguments, and SB3 gives no warning about n_steps
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sb3 = SimplifiedQ("MlpPolicy", env, replay_buffer_class=ReplayBuffer, n_steps=3, **TINY)
+    assert sb3.replay_buffer_kwargs == {} and type(sb3.replay_buffer) is ReplayBuffer and sb3.n_steps == 3
+
+
+def test_critic_modes_and_running_statistics():
+    env = ChainEnv(n_states=3)
+    batch = SimplifiedQ("MlpPolicy", env, use_target_network=True, policy_kwargs=dict(net_arch=[8], critic_norm="batch"))
+    names = [name for name, _ in batch.critic.named_buffers() if "ra_" in name]
+    assert batch._critic_has_modes and len(batch.batch_norm_stats) == len(names) > 0
+    assert len(batch.batch_norm_stats_target) == len(names)
+    layer = SimplifiedQ("MlpPolicy", env, policy_kwargs=dict(net_arch=[8], critic_norm="layer"), device="cpu")
+    assert not layer._critic_has_modes and layer.batch_norm_stats == []
+
+
+@pytest.mark.parametrize("layer", [th.nn.Dropout, th.nn.BatchNorm1d])
+def test_a_critic_with_dropout_or_torch_batch_norm_has_modes(layer, monkeypatch):
+    from sb3_simplified_q.simplified_q import policies
+
+    make_trunk = policies.make_feature_trunk
+
+    def with_layer(*args, **kwargs):
+        trunk = make_trunk(*args, **kwargs)
+        trunk.append(th.nn.Dropout(0.1) if layer is th.nn.Dropout else th.nn.BatchNorm1d(8, track_running_stats=False))
+        return trunk
+
+    monkeypatch.setattr(policies, "make_feature_trunk", with_layer)
+    model = SimplifiedQ("MlpPolicy", ChainEnv(n_states=3), **TINY)
+    assert model._critic_has_modes and model.batch_norm_stats == []  # no running statistics: the module decides
+
+
+def test_auto_resolution_reports_and_drops_the_target(capsys):
+    env = ChainEnv(n_states=3)
+    model = SimplifiedQ("MlpPolicy", env, verbose=1, batch_size=4, **TINY)
+    capsys.readouterr()
+    model._resolve_auto_coefficients()  # nothing changes: nothing printed
+    assert capsys.readouterr().out == ""
+    model.replay_buffer.add_demos(chain_demos(env))
+    model.learn_offline(1)
+    out = capsys.readouterr().out
+    assert "SimplifiedQ: cql_alpha=1.0, ntk_coef=0.2, n_steps=3\n" in out
+    assert "SimplifiedQ: use_target_network=False (demonstrations)\n" in out
+    assert model.critic_target is None and model.policy.critic_target is None and not model.policy.use_target_network
+    assert model.batch_norm_stats_target == [] and model.policy_kwargs["use_target_network"] is False
+    assert model.replay_buffer.n_steps == 3
+    quiet = SimplifiedQ("MlpPolicy", env, batch_size=4, **TINY)
+    quiet.replay_buffer.add_demos(chain_demos(env))
+    capsys.readouterr()
+    quiet.learn_offline(1)
+    assert capsys.readouterr().out == "" and quiet.critic_target is None
+
+
+def test_has_demos_is_kept_once_seen():
+    env = ChainEnv(n_states=3)
+    model = SimplifiedQ("MlpPolicy", env, demos=chain_demos(env), **TINY)
+    assert model.has_demos()
+    model.replay_buffer = None  # as after ``load`` without the buffer
+    model._demo_dataset = None
+    assert model.has_demos()
+    fresh = SimplifiedQ("MlpPolicy", env, **TINY)
+    assert not fresh.has_demos()
+    fresh.demo_paths = ["demos.hdf5"]  # configured files count before they are loaded
+    assert fresh.has_demos()
+    other = SimplifiedQ("MlpPolicy", env, **TINY)
+    other.replay_buffer.add_demos(chain_demos(env))
+    assert other.has_demos()
+
+
+def test_learn_passes_its_arguments_on(monkeypatch):
+    """SB3's defaults (``tb_log_name`` the class name), the offline phase's own ``log_interval`` and the logger."""
+    calls = []
+
+    def fake_learn(self, **kwargs):
+        calls.append(("online", kwargs))
+        return self
+
+    def fake_offline(self, gradient_steps, **kwargs):
+        calls.append(("offline", dict(gradient_steps=gradient_steps, **kwargs)))
+        return self
+
+    monkeypatch.setattr(OffPolicyAlgorithm, "learn", fake_learn)
+    monkeypatch.setattr(sq_module.OfflinePhaseMixin, "learn_offline", fake_offline)
+    env = ChainEnv(n_states=3)
+    model = SimplifiedQ("MlpPolicy", env, demos=chain_demos(env), offline_gradient_steps=5, **TINY)
+    assert model.learn(10) is model
+    defaults = dict(callback=None, log_interval=4, tb_log_name="SimplifiedQ", reset_num_timesteps=True, progress_bar=False)
+    assert calls == [
+        ("offline", dict(gradient_steps=5, callback=None, log_interval=1000, progress_bar=False)),
+        ("online", dict(total_timesteps=10, **defaults)),
+    ]
+    assert model._custom_logger is False  # restored after the phase that shared the offline logger
+    calls.clear()
+    callback = object()
+    model._offline_steps_done = 2
+    model.learn(3, callback=callback, log_interval=2, tb_log_name="run", reset_num_timesteps=False, progress_bar=True)
+    given = dict(callback=callback, log_interval=2, tb_log_name="run", reset_num_timesteps=False, progress_bar=True)
+    assert calls == [
+        ("offline", dict(gradient_steps=3, callback=callback, log_interval=1000, progress_bar=True)),
+        ("online", dict(total_timesteps=3, **given)),
+    ]
+    calls.clear()
+    model._offline_steps_done = 5
+    model.learn(3)
+    assert [phase for phase, _ in calls] == ["online"]
+
+
+def test_setup_learn_truncates_only_a_new_run_with_optimize_memory_usage():
+    env = ChainEnv(n_states=3, horizon=50, threshold=2.0)  # never reaches the goal: one long episode
+    model = SimplifiedQ("MlpPolicy", env, optimize_memory_usage=True, train_freq=1, batch_size=4, **TINY)
+    model.learn(4)
+    assert model.replay_buffer.dones.sum() == 0 and model.optimize_memory_usage is True
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        model.learn(2, reset_num_timesteps=False)  # the same run: the episode goes on
+    assert model.replay_buffer.dones.sum() == 0
+    with pytest.warns(UserWarning, match="last trajectory"):
+        model.learn(2)
+    assert model.replay_buffer.dones[5, 0] == 1 and model.optimize_memory_usage is True
+    plain = SimplifiedQ("MlpPolicy", env, train_freq=1, batch_size=4, **TINY)
+    plain.learn(4)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        plain.learn(2)
+    assert plain.replay_buffer.dones.sum() == 0
+    empty = SimplifiedQ("MlpPolicy", env, optimize_memory_usage=True, train_freq=1, batch_size=4, **TINY)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        empty.learn(2)  # nothing stored yet: nothing to truncate
+
+
+@pytest.mark.parametrize("ent_coef, gap", [("auto", None), (0.2, 1.0), ("auto", 1.0)])
+def test_save_stores_the_optimisers_and_variables(ent_coef, gap, tmp_path):
+    env = ChainEnv(n_states=3)
+    model = SimplifiedQ("MlpPolicy", env, ent_coef=ent_coef, cql_target_gap=gap, cql_alpha=1.0, **TINY)
+    state_dicts, variables = model._get_torch_save_params()
+    expected_dicts = ["policy", "actor.optimizer", "critic.optimizer"]
+    expected_variables = []
+    if ent_coef == "auto":
+        expected_dicts.append("ent_coef_optimizer")
+        expected_variables.append("log_ent_coef")
+    else:
+        expected_variables.append("ent_coef_tensor")
+    if gap is not None:
+        expected_dicts.append("cql_weight_optimizer")
+        expected_variables.append("log_cql_weight")
+    assert state_dicts == expected_dicts and variables == expected_variables
+    excluded = model._excluded_save_params()
+    for name in ("actor", "critic", "critic_target", "_demo_dataset", "_critic_head_parameters", "_async_runner"):
+        assert name in excluded
+    assert "policy" in excluded and "replay_buffer" in excluded  # SB3's own
+    if gap is not None:
+        with th.no_grad():
+            model.log_cql_weight.fill_(0.7)
+    model.save(tmp_path / "model")
+    with zipfile.ZipFile(tmp_path / "model.zip") as archive:
+        names = set(archive.namelist())
+    assert {f"{name}.pth" for name in expected_dicts} <= names
+    loaded = SimplifiedQ.load(tmp_path / "model", env=env)
+    if gap is not None:
+        assert loaded.log_cql_weight.item() == pytest.approx(0.7)
+        assert loaded.cql_weight_optimizer is not None
