@@ -285,7 +285,8 @@ def test_auto_resolution_reports_and_drops_the_target(capsys):
     out = capsys.readouterr().out
     assert "SimplifiedQ: cql_alpha=1.0, ntk_coef=0.2, n_steps=3\n" in out
     assert "SimplifiedQ: use_target_network=False (demonstrations)\n" in out
-    assert model.critic_target is None and model.policy.critic_target is None and not model.policy.use_target_network
+    assert model.critic_target is None and model.policy.critic_target is None and model.policy.use_target_network is False
+    assert model.use_target_network is False
     assert model.batch_norm_stats_target == [] and model.policy_kwargs["use_target_network"] is False
     assert model.replay_buffer.n_steps == 3
     quiet = SimplifiedQ("MlpPolicy", env, batch_size=4, **TINY)
@@ -323,13 +324,20 @@ def test_learn_passes_its_arguments_on(monkeypatch):
         calls.append(("offline", dict(gradient_steps=gradient_steps, **kwargs)))
         return self
 
+    def fake_async(self, **kwargs):
+        calls.append(("async", kwargs))
+        return self
+
     monkeypatch.setattr(OffPolicyAlgorithm, "learn", fake_learn)
     monkeypatch.setattr(sq_module.OfflinePhaseMixin, "learn_offline", fake_offline)
+    monkeypatch.setattr(SimplifiedQ, "_learn_async", fake_async)
+    monkeypatch.setattr(SimplifiedQ, "_configure_offline_logger", lambda self, name: calls.append(("logger", name)))
     env = ChainEnv(n_states=3)
     model = SimplifiedQ("MlpPolicy", env, demos=chain_demos(env), offline_gradient_steps=5, **TINY)
     assert model.learn(10) is model
     defaults = dict(callback=None, log_interval=4, tb_log_name="SimplifiedQ", reset_num_timesteps=True, progress_bar=False)
     assert calls == [
+        ("logger", "SimplifiedQ"),
         ("offline", dict(gradient_steps=5, callback=None, log_interval=1000, progress_bar=False)),
         ("online", dict(total_timesteps=10, **defaults)),
     ]
@@ -340,6 +348,7 @@ def test_learn_passes_its_arguments_on(monkeypatch):
     model.learn(3, callback=callback, log_interval=2, tb_log_name="run", reset_num_timesteps=False, progress_bar=True)
     given = dict(callback=callback, log_interval=2, tb_log_name="run", reset_num_timesteps=False, progress_bar=True)
     assert calls == [
+        ("logger", "run"),
         ("offline", dict(gradient_steps=3, callback=callback, log_interval=1000, progress_bar=True)),
         ("online", dict(total_timesteps=3, **given)),
     ]
@@ -347,6 +356,10 @@ def test_learn_passes_its_arguments_on(monkeypatch):
     model._offline_steps_done = 5
     model.learn(3)
     assert [phase for phase, _ in calls] == ["online"]
+    calls.clear()
+    model.async_learning = True  # the asynchronous mode takes the online phase with the same arguments
+    model.learn(3)
+    assert calls == [("async", dict(total_timesteps=3, **defaults))]
 
 
 def test_setup_learn_truncates_only_a_new_run_with_optimize_memory_usage():
@@ -358,19 +371,58 @@ def test_setup_learn_truncates_only_a_new_run_with_optimize_memory_usage():
         warnings.simplefilter("error")
         model.learn(2, reset_num_timesteps=False)  # the same run: the episode goes on
     assert model.replay_buffer.dones.sum() == 0
-    with pytest.warns(UserWarning, match="last trajectory"):
+    with pytest.warns(UserWarning, match=full(sq_module.TRUNCATION_WARNING)):
         model.learn(2)
     assert model.replay_buffer.dones[5, 0] == 1 and model.optimize_memory_usage is True
+    assert sq_module.TRUNCATION_WARNING.startswith("The last trajectory in the replay buffer will be truncated, see ")
     plain = SimplifiedQ("MlpPolicy", env, train_freq=1, batch_size=4, **TINY)
     plain.learn(4)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         plain.learn(2)
     assert plain.replay_buffer.dones.sum() == 0
-    empty = SimplifiedQ("MlpPolicy", env, optimize_memory_usage=True, train_freq=1, batch_size=4, **TINY)
+    one = SimplifiedQ("MlpPolicy", env, optimize_memory_usage=True, train_freq=1, batch_size=4, **TINY)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        empty.learn(2)  # nothing stored yet: nothing to truncate
+        one.learn(1)  # nothing stored yet: nothing to truncate
+    with pytest.warns(UserWarning, match="last trajectory"):
+        one.learn(1)  # one stored transition is an episode to end
+    assert one.replay_buffer.dones[0, 0] == 1
+
+
+@pytest.mark.parametrize("optimize_memory_usage", [False, True])
+def test_setup_learn_leaves_sb3_buffers_to_sb3(optimize_memory_usage):
+    env = ChainEnv(n_states=3, horizon=50, threshold=2.0)
+    model = SimplifiedQ(
+        "MlpPolicy",
+        env,
+        replay_buffer_class=ReplayBuffer,
+        replay_buffer_kwargs=dict(handle_timeout_termination=False),
+        optimize_memory_usage=optimize_memory_usage,
+        train_freq=1,
+        batch_size=4,
+        buffer_size=100,
+        **TINY,
+    )
+    model.learn(4)
+    assert model.replay_buffer.optimize_memory_usage is optimize_memory_usage
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        model.learn(2)
+    truncated = [w for w in caught if "last trajectory" in str(w.message)]
+    assert len(truncated) == int(optimize_memory_usage)
+    assert model.replay_buffer.dones[3, 0] == int(optimize_memory_usage)  # SB3's own truncation of the last step
+
+
+def test_setup_learn_passes_sb3_defaults_on(monkeypatch):
+    calls = []
+    monkeypatch.setattr(OffPolicyAlgorithm, "_setup_learn", lambda self, *args: calls.append(args) or (args[0], None))
+    callback = object()
+    for buffer_class in (None, ReplayBuffer):
+        model = SimplifiedQ("MlpPolicy", ChainEnv(), replay_buffer_class=buffer_class, **TINY)
+        model._setup_learn(5)
+        model._setup_learn(6, callback, False, "name", True)
+    assert calls == [(5, None, True, "run", False), (6, callback, False, "name", True)] * 2
 
 
 @pytest.mark.parametrize("ent_coef, gap", [("auto", None), (0.2, 1.0), ("auto", 1.0)])
@@ -404,3 +456,75 @@ def test_save_stores_the_optimisers_and_variables(ent_coef, gap, tmp_path):
     if gap is not None:
         assert loaded.log_cql_weight.item() == pytest.approx(0.7)
         assert loaded.cql_weight_optimizer is not None
+
+
+def test_bc_builds_its_buffer_loads_file_demos_and_passes_learn_arguments(tmp_path, monkeypatch):
+    from sb3_simplified_q import BC
+    from sb3_simplified_q.common.datasets import write_robomimic_hdf5
+
+    env = ChainEnv(n_states=3)
+    path = tmp_path / "demos.hdf5"
+    write_robomimic_hdf5(path, chain_demos(env, n_episodes=2))
+    model = BC("MlpPolicy", env, demos=path, batch_size=4, **TINY)
+    assert model.demo_paths == [str(path)] and model._demo_dataset is None and model.replay_buffer.demo_size() == 4
+
+    class OwnBuffer(DemoReplayBuffer):
+        pass
+
+    own = BC("MlpPolicy", env, replay_buffer_class=OwnBuffer, **TINY)
+    assert own.replay_buffer_class is OwnBuffer and type(own.replay_buffer) is OwnBuffer
+    assert BC("MultiInputPolicy", DictImageEnv(), buffer_size=10, **TINY).replay_buffer_class is DictDemoReplayBuffer
+    # save leaves the in-memory demos out
+    in_memory = BC("MlpPolicy", env, demos=chain_demos(env), **TINY)
+    assert "_demo_dataset" in in_memory._excluded_save_params()
+    in_memory.save(tmp_path / "bc")
+    with zipfile.ZipFile(tmp_path / "bc.zip") as archive:
+        assert "_demo_dataset" not in archive.read("data").decode()
+    # learn(): the logger takes the run name, the offline phase the other arguments (SB3's defaults, BC's log_interval)
+    calls = []
+    monkeypatch.setattr(BC, "_configure_offline_logger", lambda self, name: calls.append(("logger", name)))
+    monkeypatch.setattr(BC, "learn_offline", lambda self, steps, **kwargs: calls.append(("offline", steps, kwargs)) or self)
+    assert model.learn(5) is model
+    assert calls == [("logger", "BC"), ("offline", 5, dict(callback=None, log_interval=1000, progress_bar=False))]
+    calls.clear()
+    callback = object()
+    model.learn(3, callback=callback, log_interval=2, tb_log_name="run", progress_bar=True)
+    assert calls == [("logger", "run"), ("offline", 3, dict(callback=callback, log_interval=2, progress_bar=True))]
+
+
+def test_learn_offline_takes_positional_arguments():
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class Count(BaseCallback):
+        def _on_step(self) -> bool:
+            return True
+
+    env = ChainEnv(n_states=3)
+    model = SimplifiedQ("MlpPolicy", env, demos=chain_demos(env), batch_size=4, **TINY)
+    callback = Count()
+    model.learn_offline(3, callback, 1)  # gradient steps, callback, log_interval
+    assert callback.n_calls == 3 and model._offline_steps_done == 3
+    assert model.logger.name_to_value == {}  # dumped every step (log_interval=1)
+
+
+def test_ntk_gram_runs_under_the_mixed_precision_autocast(monkeypatch):
+    seen = []
+    penalty = sq_module.ntk_penalty
+
+    def recording(*args, **kwargs):
+        seen.append(th.is_autocast_enabled("cpu") and th.get_autocast_dtype("cpu"))
+        return penalty(*args, **kwargs)
+
+    monkeypatch.setattr(sq_module, "ntk_penalty", recording)
+    env = ChainEnv(n_states=3)
+    for mixed_precision in (None, "bf16"):
+        model = SimplifiedQ(
+            "MlpPolicy",
+            env,
+            demos=chain_demos(env),
+            batch_size=4,
+            policy_kwargs=dict(net_arch=[8], mixed_precision=mixed_precision),
+            device="cpu",
+        )
+        model.learn_offline(1)
+    assert seen == [False, th.bfloat16]

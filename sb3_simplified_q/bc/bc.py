@@ -157,9 +157,7 @@ class BC(OfflinePhaseMixin, OffPolicyAlgorithm):
         :return: the trained model
         """
         self._configure_offline_logger(tb_log_name)
-        return self.learn_offline(
-            total_timesteps, callback=callback, log_interval=log_interval, progress_bar=progress_bar, tb_log_name=tb_log_name
-        )
+        return self.learn_offline(total_timesteps, callback=callback, log_interval=log_interval, progress_bar=progress_bar)
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.actor.optimizer"], []

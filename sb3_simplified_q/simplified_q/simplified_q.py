@@ -40,6 +40,11 @@ from sb3_simplified_q.simplified_q.policies import (
 )
 
 SelfSimplifiedQ = TypeVar("SelfSimplifiedQ", bound="SimplifiedQ")
+#: SB3's warning when a new run ends the episode that the replay buffer holds last (``optimize_memory_usage``)
+TRUNCATION_WARNING = (
+    "The last trajectory in the replay buffer will be truncated, see https://github.com/DLR-RM/stable-baselines3/issues/46."
+    "You should use `reset_num_timesteps=False` or `optimize_memory_usage=False`to avoid that issue."
+)
 
 
 class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
@@ -416,22 +421,14 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         tb_log_name: str = "run",
         progress_bar: bool = False,
     ) -> tuple[int, BaseCallback]:
+        if not hasattr(self.replay_buffer, "truncate_last_trajectory"):  # SB3's buffers: SB3's own truncation
+            return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
         # SB3's optimize_memory_usage=True marks the last stored step as done when a new run resets the env; the
         # package's buffers store observations once anyway and take the same care of the running episodes
         optimize_memory_usage, self.optimize_memory_usage = self.optimize_memory_usage, False
         try:
-            if (
-                optimize_memory_usage
-                and reset_num_timesteps
-                and hasattr(self.replay_buffer, "truncate_last_trajectory")
-                and self.replay_buffer.online_size() > 0
-            ):
-                warnings.warn(
-                    "The last trajectory in the replay buffer will be truncated, "
-                    "see https://github.com/DLR-RM/stable-baselines3/issues/46."
-                    "You should use `reset_num_timesteps=False` or `optimize_memory_usage=False`"
-                    "to avoid that issue."
-                )
+            if optimize_memory_usage and reset_num_timesteps and self.replay_buffer.online_size() > 0:
+                warnings.warn(TRUNCATION_WARNING)
                 self.replay_buffer.truncate_last_trajectory()
             return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
         finally:
