@@ -464,7 +464,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
 
     def _entropy_coefficient(self, log_prob: th.Tensor) -> tuple[th.Tensor, th.Tensor | None]:
         """Current entropy coefficient and, when it is learned, its loss (SAC's automatic tuning)."""
-        if self.ent_coef_optimizer is None or self.log_ent_coef is None:
+        if self.log_ent_coef is None:  # (set together with its optimiser)
             return self.ent_coef_tensor, None
         assert isinstance(self.target_entropy, float)
         ent_coef_loss = -(self.log_ent_coef * (log_prob + self.target_entropy).detach()).mean()
@@ -491,6 +491,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         n_proposed = self.cql_n_actions * (3 if policy_proposals else 1)
         action_dim = self.action_space.shape[0]  # type: ignore[index]
         stats: dict[str, list[th.Tensor]] = {}
+        zero = th.zeros((), device=self.device)  # the value of a term that is off
 
         for _ in range(gradient_steps):
             data = self._sample(batch_size, offline)
@@ -503,7 +504,8 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
             actions_pi, log_prob = self.actor.action_log_prob(data.observations)
             log_prob = log_prob.reshape(-1, 1)
             ent_coef, ent_coef_loss = self._entropy_coefficient(log_prob)
-            if ent_coef_loss is not None and self.ent_coef_optimizer is not None:
+            if ent_coef_loss is not None:
+                assert self.ent_coef_optimizer is not None
                 self.ent_coef_optimizer.zero_grad()
                 ent_coef_loss.backward()
                 self.ent_coef_optimizer.step()
@@ -549,16 +551,17 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
 
             td_loss = 0.5 * ((q_data.unsqueeze(-1) - target_q.unsqueeze(0)) ** 2).mean(dim=(1, 2)).sum()
             critic_loss = td_loss
-            cql_loss = ntk_loss = dr3_loss = th.zeros((), device=self.device)
-            cql_weight = th.ones((), device=self.device)
+            cql_loss = ntk_loss = dr3_loss = zero
+            cql_weight = zero + 1.0
             if self.cql_alpha > 0:
                 assert q_proposed is not None
                 cql_loss = cql_penalty(q_proposed, proposed_actions, q_data, data.actions, self.cql_mode, log_density)
-                if self.cql_weight_optimizer is not None and self.log_cql_weight is not None:
+                if self.cql_weight_optimizer is not None:
                     cql_weight = self._update_cql_weight(cql_loss.detach() / q_data.shape[0])
                 critic_loss = critic_loss + cql_weight * self.cql_alpha * cql_loss
             if self.ntk_coef > 0:
-                assert phi_next is not None and phi_uniform is not None
+                assert phi_next is not None
+                assert phi_uniform is not None
                 with self._gram_autocast():
                     ntk_loss = ntk_penalty(phi_next, phi_uniform, mode=self.ntk_mode)
                 critic_loss = critic_loss + self.ntk_coef * ntk_loss
@@ -581,7 +584,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
                 if self.actor_bc_coef > 0:
                     n_demo = self.replay_buffer.last_demo_count  # type: ignore[attr-defined]
                     bc_loss = ((self.actor(data.observations, deterministic=True) - data.actions) ** 2)[:n_demo]
-                    bc_loss = bc_loss.sum(dim=-1).mean() if n_demo > 0 else th.zeros((), device=self.device)
+                    bc_loss = bc_loss.sum(dim=-1).mean() if n_demo > 0 else zero
                     actor_loss = actor_loss + self.actor_bc_coef * q_pi.abs().mean().detach() * bc_loss
                 self.actor.optimizer.zero_grad()
                 actor_loss.backward()
@@ -651,7 +654,9 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         :param penalty_per_critic: The CQL penalty averaged over critics (no gradient)
         :return: The multiplier before the step (no gradient), clipped to ``[0, 1e6]``
         """
-        assert self.log_cql_weight is not None and self.cql_weight_optimizer is not None and self.cql_target_gap is not None
+        assert self.log_cql_weight is not None
+        assert self.cql_weight_optimizer is not None
+        assert self.cql_target_gap is not None
         cql_weight = self.log_cql_weight.exp().clamp(0.0, 1e6)
         weight_loss = -(cql_weight * (self.cql_alpha * penalty_per_critic - self.cql_target_gap)).sum()
         self.cql_weight_optimizer.zero_grad()
