@@ -4,6 +4,7 @@ arguments (whole messages), ``_setup_model``'s choices, the ``"auto"`` resolutio
 on, and what ``save`` stores. Small and fast: no test here trains for more than a few steps.
 """
 
+import dataclasses
 import re
 import warnings
 import zipfile
@@ -19,6 +20,7 @@ from stable_baselines3.common.type_aliases import TrainFrequencyUnit
 
 from sb3_simplified_q import SimplifiedQ
 from sb3_simplified_q.common.buffers import DemoReplayBuffer, DictDemoReplayBuffer
+from sb3_simplified_q.common.datasets import DemoDataset
 from sb3_simplified_q.simplified_q import simplified_q as sq_module
 from tests.conftest import ChainEnv, DictImageEnv, chain_demos
 
@@ -258,20 +260,22 @@ def test_critic_modes_and_running_statistics():
     assert not layer._critic_has_modes and layer.batch_norm_stats == []
 
 
-@pytest.mark.parametrize("layer", [th.nn.Dropout, th.nn.BatchNorm1d])
-def test_a_critic_with_dropout_or_torch_batch_norm_has_modes(layer, monkeypatch):
+@pytest.mark.parametrize("layer, tracked", [(th.nn.Dropout, False), (th.nn.BatchNorm1d, False), (th.nn.BatchNorm1d, True)])
+def test_a_critic_with_dropout_or_torch_batch_norm_has_modes(layer, tracked, monkeypatch):
     from sb3_simplified_q.simplified_q import policies
 
     make_trunk = policies.make_feature_trunk
 
     def with_layer(*args, **kwargs):
         trunk = make_trunk(*args, **kwargs)
-        trunk.append(th.nn.Dropout(0.1) if layer is th.nn.Dropout else th.nn.BatchNorm1d(8, track_running_stats=False))
+        trunk.append(th.nn.Dropout(0.1) if layer is th.nn.Dropout else th.nn.BatchNorm1d(8, track_running_stats=tracked))
         return trunk
 
     monkeypatch.setattr(policies, "make_feature_trunk", with_layer)
     model = SimplifiedQ("MlpPolicy", ChainEnv(n_states=3), **TINY)
-    assert model._critic_has_modes and model.batch_norm_stats == []  # no running statistics: the module decides
+    assert model._critic_has_modes
+    # torch's running statistics (mean and variance) are copied to a target critic like batch renormalisation's
+    assert len(model.batch_norm_stats) == (2 if tracked else 0)
 
 
 def test_auto_resolution_reports_and_drops_the_target(capsys):
@@ -304,12 +308,21 @@ def test_has_demos_is_kept_once_seen():
     model._demo_dataset = None
     assert model.has_demos()
     fresh = SimplifiedQ("MlpPolicy", env, **TINY)
-    assert not fresh.has_demos()
+    assert fresh.has_demos() is False
     fresh.demo_paths = ["demos.hdf5"]  # configured files count before they are loaded
     assert fresh.has_demos()
     other = SimplifiedQ("MlpPolicy", env, **TINY)
-    other.replay_buffer.add_demos(chain_demos(env))
-    assert other.has_demos()
+    one = chain_demos(env).episodes[0]
+    one = dataclasses.replace(
+        one,
+        observations={"obs": one.observations["obs"][-1:]},
+        next_observations={"obs": one.next_observations["obs"][-1:]},
+        actions=one.actions[-1:],
+        rewards=one.rewards[-1:],
+        dones=one.dones[-1:],
+    )
+    other.replay_buffer.add_demos(DemoDataset(episodes=[one]))  # a store of one transition
+    assert other.replay_buffer.demo_size() == 1 and other.has_demos()
 
 
 def test_learn_passes_its_arguments_on(monkeypatch):
@@ -528,3 +541,61 @@ def test_ntk_gram_runs_under_the_mixed_precision_autocast(monkeypatch):
         )
         model.learn_offline(1)
     assert seen == [False, th.bfloat16]
+
+
+def test_construction_with_demos_resolves_once(capsys):
+    """With ``demos`` the paper's values are known from the start: nothing is re-resolved or dropped at set-up."""
+    env = ChainEnv(n_states=3)
+    model = SimplifiedQ("MlpPolicy", env, demos=chain_demos(env), verbose=1, **TINY)
+    assert "SimplifiedQ:" not in capsys.readouterr().out  # (SB3's own lines: device, Monitor wrapper)
+    assert (model.cql_alpha, model.ntk_coef, model.n_steps, model.use_target_network) == (1.0, 0.2, 3, False)
+
+
+def test_a_loaded_model_keeps_setting_its_buffer_n_steps(tmp_path):
+    env = ChainEnv(n_states=3)
+    model = SimplifiedQ("MlpPolicy", env, batch_size=4, **TINY)
+    model.save(tmp_path / "model")
+    loaded = SimplifiedQ.load(tmp_path / "model", env=env)
+    assert loaded._buffer_takes_n_steps and loaded.replay_buffer.n_steps == 1
+    loaded.replay_buffer.add_demos(chain_demos(env))
+    loaded.learn_offline(1)
+    assert loaded.n_steps == 3 and loaded.replay_buffer.n_steps == 3
+    fixed = SimplifiedQ("MlpPolicy", env, replay_buffer_kwargs=dict(n_steps=2), batch_size=4, **TINY)
+    fixed.save(tmp_path / "fixed")
+    reloaded = SimplifiedQ.load(tmp_path / "fixed", env=env)
+    reloaded.replay_buffer.add_demos(chain_demos(env))
+    reloaded.learn_offline(1)
+    assert not reloaded._buffer_takes_n_steps and reloaded.replay_buffer.n_steps == 2
+
+
+def test_entropy_optimiser_starts_at_the_schedule_start():
+    model = SimplifiedQ("MlpPolicy", ChainEnv(), learning_rate=lambda progress: 1e-3 * progress, **TINY)
+    assert model.ent_coef_optimizer.param_groups[0]["lr"] == pytest.approx(1e-3)
+
+
+def test_saves_from_before_the_settings_keep_their_numbers():
+    """A model whose save has no ``*_setting`` attributes keeps the numbers it was saved with."""
+    env = ChainEnv(n_states=3)
+    model = SimplifiedQ("MlpPolicy", env, cql_alpha=0.5, ntk_coef=0.1, n_steps=2, batch_size=4, **TINY)
+    for name in ("cql_alpha_setting", "ntk_coef_setting", "n_steps_setting", "use_target_network_setting"):
+        delattr(model, name)
+    model.replay_buffer.add_demos(chain_demos(env))
+    model.learn_offline(1)
+    assert (model.cql_alpha, model.ntk_coef, model.n_steps) == (0.5, 0.1, 2)
+    assert model.critic_target is not None  # no "auto" to drop it
+    unresolved = SimplifiedQ("MlpPolicy", env, **TINY)
+    unresolved.cql_alpha_setting = unresolved.ntk_coef_setting = unresolved.n_steps_setting = None  # as during load
+    unresolved.cql_alpha, unresolved.ntk_coef, unresolved.n_steps = 0.7, 0.3, 4
+    unresolved._resolve_auto_coefficients()
+    assert (unresolved.cql_alpha, unresolved.ntk_coef, unresolved.n_steps) == (0.7, 0.3, 4)
+
+
+def test_the_latent_cache_gets_the_policy_encoder():
+    from sb3_simplified_q.common.extractors import image_policy_kwargs
+    from sb3_simplified_q.common.latent_cache import LatentCacheReplayBuffer
+
+    kwargs = image_policy_kwargs("random", actor_arch=(8,), critic_arch=(8,), channels=(4,), hidden_dim=8, latent_dim=4)
+    model = SimplifiedQ(
+        "MultiInputPolicy", DictImageEnv(), buffer_size=10, replay_buffer_class=LatentCacheReplayBuffer, policy_kwargs=kwargs
+    )
+    assert model.replay_buffer.encoder is model.policy.latent_encoder()

@@ -10,6 +10,7 @@ from typing import Any, ClassVar, TypeVar
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from sb3_contrib.common.torch_layers import BatchRenorm
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import ActionNoise
@@ -212,7 +213,6 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         if n_steps != "auto" and (isinstance(n_steps, str) or n_steps < 1):
             raise ValueError(f"n_steps must be 'auto' or at least 1, got {n_steps!r}")
         has_demos = demos is not None
-        auto_n_steps = _resolve_auto(cql_alpha, ntk_coef, n_steps, has_demos=has_demos)[2]
         if cql_mode not in CQL_MODES:
             raise ValueError(f"Unknown cql_mode {cql_mode!r}, expected one of {CQL_MODES}")
         if ntk_mode not in NTK_MODES:
@@ -251,7 +251,6 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
             replay_buffer_class=replay_buffer_class,
             replay_buffer_kwargs=replay_buffer_kwargs,
             optimize_memory_usage=optimize_memory_usage,
-            n_steps=auto_n_steps,
             policy_kwargs=policy_kwargs,
             stats_window_size=stats_window_size,
             tensorboard_log=tensorboard_log,
@@ -348,12 +347,10 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         )
         #: Whether the critic's output depends on its training mode (batch norm, batch renorm, dropout): only then does
         #: the actor's pass switch it to evaluation mode (a switch walks every submodule, a cost on each update)
-        mode_dependent = (th.nn.modules.batchnorm._BatchNorm, th.nn.modules.dropout._DropoutNd)
-        self._critic_has_modes = len(self.batch_norm_stats) > 0 or any(
-            isinstance(module, mode_dependent) for module in self.critic.modules()
-        )
+        mode_dependent = (th.nn.modules.batchnorm._BatchNorm, BatchRenorm, th.nn.modules.dropout._DropoutNd)
+        self._critic_has_modes = any(isinstance(module, mode_dependent) for module in self.critic.modules())
         if self.target_entropy == "auto":
-            self.target_entropy = float(-np.prod(self.action_space.shape).astype(np.float32))  # type: ignore[union-attr]
+            self.target_entropy = -float(np.prod(self.action_space.shape))  # type: ignore[union-attr]
         else:
             self.target_entropy = float(self.target_entropy)
         if isinstance(self.ent_coef, str) and self.ent_coef.startswith("auto"):
