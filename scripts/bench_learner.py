@@ -8,8 +8,10 @@ Gradient updates per second of the learners, measured in one run so that the rat
     is timed: the latent cache pays its encoder there, SAC inside every update. The ratios count, per update, the
     update plus the insertion of one transition (one update per env step, the paper's UTD).
 [c] the paper's block: 60 updates at batch 512, actor 64x64 tanh, twin 2048x2048 ReLU critics, frozen encoder + cache;
-    end to end (E2E, an encoder each for actor and critic), timed over fewer updates and scaled to 60.
-[d] bf16 autocast vs float32 on the same blocks; the batched critic ensemble vs a loop over critics.
+    end to end (E2E, an encoder each for actor and critic), timed over fewer updates and scaled to 60; a torch profile
+    of the bf16 update, its CPU time by op group.
+[d] bf16 autocast vs float32 on the same blocks, fused vs default Adam on the paper block; the batched critic ensemble
+    vs a loop over critics; the latent cache's encoding of one frame in float32 and under bf16 autocast.
 
 Elsewhere only ``train()`` is timed (sampling included), on buffers filled with random data beforehand. FLOP counts
 are analytic (``paper_block_gflop``), not measured.
@@ -22,6 +24,7 @@ Example::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import tempfile
 import time
@@ -174,6 +177,43 @@ def seconds_per_update(models: dict[str, object], n_updates: dict[str, int], rep
     return best
 
 
+def best_seconds(run: Callable[[], object], repeats: int, calls: int) -> float:
+    """Best time per call of ``run`` over ``repeats`` rounds of ``calls`` calls (after one warm-up call)."""
+    run()
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(calls):
+            run()
+        best = min(best, (time.perf_counter() - start) / calls)
+    return best
+
+
+#: Profiler op names -> the groups ``profile_shares`` reports
+PROFILE_GROUPS = {
+    "matmul": ("aten::bmm", "aten::baddbmm", "aten::mm", "aten::addmm", "aten::matmul"),
+    "casts": ("aten::copy_", "aten::_to_copy"),
+    "Adam": ("aten::_foreach", "aten::_fused_adam", "aten::lerp", "aten::addcdiv", "aten::addcmul", "aten::sqrt"),
+    "cat/stack": ("aten::cat", "aten::stack"),
+    "relu": ("aten::relu", "aten::clamp_min", "aten::threshold_backward"),
+}
+
+
+def profile_shares(model, n_updates: int) -> list[str]:
+    """Shares of self CPU time of ``n_updates`` updates by op group (``PROFILE_GROUPS``; the rest is "other")."""
+    from torch.profiler import ProfilerActivity, profile
+
+    model.train(gradient_steps=1, batch_size=model.batch_size)
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        model.train(gradient_steps=n_updates, batch_size=model.batch_size)
+    totals = dict.fromkeys([*PROFILE_GROUPS, "other"], 0.0)
+    for event in prof.key_averages():
+        group = next((g for g, prefixes in PROFILE_GROUPS.items() if event.key.startswith(prefixes)), "other")
+        totals[group] += event.self_cpu_time_total
+    whole = sum(totals.values())
+    return [f"{group} {100 * t / whole:.0f}%" for group, t in totals.items()]
+
+
 def trunk_seconds(make: Callable[[], nn.Module], batch: int, input_dim: int, dtype: th.dtype | None, repeats: int) -> float:
     """Best time of a forward + backward pass of a critic trunk."""
     trunk, x = make(), th.randn(batch, input_dim)
@@ -229,13 +269,13 @@ def main() -> None:
 
     image_env = BenchEnv(image=True)
 
-    def frozen(batch: int, **kwargs) -> SimplifiedQ:
+    def frozen(batch: int, optimizer_kwargs: dict | None = None, **kwargs) -> SimplifiedQ:
         return SimplifiedQ(
             "MultiInputPolicy",
             image_env,
             batch_size=batch,
             buffer_size=5000,
-            policy_kwargs=image_policy_kwargs("frozen", checkpoint, **kwargs),
+            policy_kwargs={**image_policy_kwargs("frozen", checkpoint, **kwargs), "optimizer_kwargs": optimizer_kwargs or {}},
             replay_buffer_class=LatentCacheReplayBuffer,
             seed=0,
             **PAPER,
@@ -272,19 +312,21 @@ def main() -> None:
         models = {
             "frozen-cache": frozen(batch),
             "frozen-cache-bf16": frozen(batch, mixed_precision="bf16"),
+            "frozen-cache-bf16-fused": frozen(batch, optimizer_kwargs=dict(fused=True), mixed_precision="bf16"),
             "e2e": SimplifiedQ("MultiInputPolicy", image_env, policy_kwargs=image_policy_kwargs("e2e"), **e2e_kwargs),
             "e2e-bf16": SimplifiedQ(
                 "MultiInputPolicy", image_env, policy_kwargs=image_policy_kwargs("e2e", mixed_precision="bf16"), **e2e_kwargs
             ),
         }
         models = {name: prepared(model, 2000) for name, model in models.items()}
-        n_updates = {"frozen-cache": 60, "frozen-cache-bf16": 60, "e2e": args.e2e_updates, "e2e-bf16": args.e2e_updates}
+        n_updates = {"frozen-cache": 60, "frozen-cache-bf16": 60, "frozen-cache-bf16-fused": 60}
+        n_updates.update({"e2e": args.e2e_updates, "e2e-bf16": args.e2e_updates})
         times = seconds_per_update(models, n_updates, max(1, rep - 1))
         block = {name: 60 * t for name, t in times.items()}
         print(
             f"[c] paper block, 60 updates at batch {batch}, actor 64x64 tanh, twin critics 2048x2048 ReLU: "
             f"frozen + cache {block['frozen-cache']:.1f} s fp32, {block['frozen-cache-bf16']:.1f} s bf16 "
-            f"(target: 10 s on 1 thread, 6 s on 2); "
+            f"(target: 10 s on 1 thread, 6 s on 2), {block['frozen-cache-bf16-fused']:.1f} s bf16 with fused Adam; "
             f"E2E {block['e2e']:.0f} s fp32, {block['e2e-bf16']:.0f} s bf16 (scaled from {args.e2e_updates} updates)"
         )
         work = 60 * paper_block_gflop()
@@ -296,8 +338,12 @@ def main() -> None:
         )
         print(
             f"[d] bf16 vs fp32 on the paper block: frozen + cache {block['frozen-cache'] / block['frozen-cache-bf16']:.2f}x "
-            f"faster, E2E {block['e2e'] / block['e2e-bf16']:.2f}x faster"
+            f"faster, E2E {block['e2e'] / block['e2e-bf16']:.2f}x faster; "
+            f"fused vs default Adam (bf16): {block['frozen-cache-bf16'] / block['frozen-cache-bf16-fused']:.2f}x faster"
         )
+        if "c" not in args.skip:
+            shares = profile_shares(models["frozen-cache-bf16"], n_updates=5)
+            print("[c] profile of the bf16 frozen + cache update (share of CPU time): " + ", ".join(shares))
 
     if "d" not in args.skip:
         input_dim = 64 + 13 + 1 + 7
@@ -320,6 +366,16 @@ def main() -> None:
                 name = "bf16" if dtype is not None else "fp32"
                 line.append(f"{name} loop {t_loop * 1e3:.1f} ms, batched {t_batched * 1e3:.1f} ms ({t_loop / t_batched:.2f}x)")
             print(f"[d] twin critic trunk {widths[0]}x{widths[1]}, {batch} rows, forward + backward: " + "; ".join(line))
+        buffer = frozen(256).replay_buffer
+        frame = {"image": np.zeros((1, *buffer.image_observation_space["image"].shape), np.uint8)}
+        encode = {}
+        for name, context in (("fp32", contextlib.nullcontext), ("bf16 autocast", lambda: th.autocast("cpu", th.bfloat16))):
+            with context():
+                encode[name] = best_seconds(lambda: buffer.latents("image", frame["image"]), rep + 2, 10)
+        print(
+            f"[d] latent cache, encoding of one frame ({buffer.n_copies} images: it and its shifted copies): "
+            + ", ".join(f"{name} {1e3 * t:.2f} ms" for name, t in encode.items())
+        )
     print(f"load average {os.getloadavg()[0]:.1f} at the end")
 
 
