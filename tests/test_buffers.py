@@ -765,3 +765,30 @@ def test_augmentation_shifts_images_spatially(channels_first):
         np.testing.assert_array_equal(images[..., 1] - images[..., 0], 40)
         np.testing.assert_array_equal(images[..., 2] - images[..., 1], 40)
         assert (images[:, :, 0, 0] != ramp[None, :, 0, 0]).any()  # some rows moved
+
+
+@pytest.mark.parametrize("dict_obs", [False, True])
+def test_truncate_last_trajectory_ends_every_lane(dict_obs):
+    """SB3's ``truncate_last_trajectory`` ends the running episode of each env at its newest transition."""
+    buffer = make_buffer(dict_obs, 20, n_envs=2)
+    ids = np.array([1, 2])
+    for _ in range(3):
+        buffer.add(make_obs(ids, dict_obs), make_obs(ids + 10, dict_obs), np.zeros((2, 2)), np.zeros(2), np.zeros(2), [{}, {}])
+        ids = ids + 10
+    assert buffer.dones.sum() == 0
+    buffer.truncate_last_trajectory()
+    np.testing.assert_array_equal(buffer.dones[:3], [[0, 0], [0, 0], [1, 1]])
+    assert not buffer.online.running.any()
+
+
+def test_size_counts_both_stores():
+    rng = np.random.default_rng(0)
+    buffer = make_buffer(False, 20)
+    dataset, _ = make_demo_dataset(rng, 2, False)
+    buffer.add_demos(dataset)
+    ids = np.array([1])
+    for _ in range(3):
+        buffer.add(make_obs(ids, False), make_obs(ids + 1, False), np.zeros((1, 2)), np.zeros(1), np.zeros(1), [{}])
+        ids = ids + 1
+    assert buffer.online_size() == 3 and buffer.demo_size() > 0
+    assert buffer.size() == buffer.demo_size() + 3
