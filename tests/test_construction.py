@@ -384,8 +384,12 @@ def test_setup_learn_truncates_only_a_new_run_with_optimize_memory_usage():
         warnings.simplefilter("error")
         model.learn(2, reset_num_timesteps=False)  # the same run: the episode goes on
     assert model.replay_buffer.dones.sum() == 0
-    with pytest.warns(UserWarning, match=full(sq_module.TRUNCATION_WARNING)):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         model.learn(2)
+    # one warning, the package's: SB3's own check reads the buffer's pos and full, which stay at 0 and False
+    assert [str(w.message) for w in caught if "trajectory" in str(w.message)] == [sq_module.TRUNCATION_WARNING]
+    assert model.replay_buffer.pos == 0 and model.replay_buffer.full is False
     assert model.replay_buffer.dones[5, 0] == 1 and model.optimize_memory_usage is True
     assert sq_module.TRUNCATION_WARNING.startswith("The last trajectory in the replay buffer will be truncated, see ")
     plain = SimplifiedQ("MlpPolicy", env, train_freq=1, batch_size=4, **TINY)
@@ -522,25 +526,32 @@ def test_learn_offline_takes_positional_arguments():
 
 def test_ntk_gram_runs_under_the_mixed_precision_autocast(monkeypatch):
     seen = []
-    penalty = sq_module.ntk_penalty
 
-    def recording(*args, **kwargs):
-        seen.append(th.is_autocast_enabled("cpu") and th.get_autocast_dtype("cpu"))
-        return penalty(*args, **kwargs)
+    def recording(penalty):
+        def run(*args, **kwargs):
+            seen.append((penalty.__name__, th.is_autocast_enabled("cpu") and th.get_autocast_dtype("cpu")))
+            return penalty(*args, **kwargs)
 
-    monkeypatch.setattr(sq_module, "ntk_penalty", recording)
+        return run
+
+    for name in ("ntk_penalty", "ntk_gram_penalty"):
+        monkeypatch.setattr(sq_module, name, recording(getattr(sq_module, name)))
     env = ChainEnv(n_states=3)
     for mixed_precision in (None, "bf16"):
-        model = SimplifiedQ(
-            "MlpPolicy",
-            env,
-            demos=chain_demos(env),
-            batch_size=4,
-            policy_kwargs=dict(net_arch=[8], mixed_precision=mixed_precision),
-            device="cpu",
-        )
-        model.learn_offline(1)
-    assert seen == [False, th.bfloat16]
+        for ntk_mode in ("gram", "cross"):
+            model = SimplifiedQ(
+                "MlpPolicy",
+                env,
+                demos=chain_demos(env),
+                batch_size=4,
+                ntk_mode=ntk_mode,
+                policy_kwargs=dict(net_arch=[8], mixed_precision=mixed_precision),
+                device="cpu",
+            )
+            model.learn_offline(1)
+    # the gram mode takes the view of the joint forward's features, the cross mode pairs them
+    expected = [("ntk_gram_penalty", False), ("ntk_penalty", False), ("ntk_gram_penalty", th.bfloat16)]
+    assert seen == [*expected, ("ntk_penalty", th.bfloat16)]
 
 
 def test_construction_with_demos_resolves_once(capsys):

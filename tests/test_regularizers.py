@@ -7,6 +7,7 @@ from sb3_simplified_q.common.regularizers import (
     cql_penalty,
     dr3_penalty,
     feature_dot_abs_mean,
+    ntk_gram_penalty,
     ntk_penalty,
     uniform_log_density,
 )
@@ -205,3 +206,36 @@ def test_cql_weighted_by_loops_and_the_defaults():
 
 def test_ntk_penalty_default_mode_is_gram():
     assert ntk_penalty(PHI_A, PHI_B).item() == pytest.approx(ntk_penalty(PHI_A, PHI_B, mode="gram").item())
+
+
+@pytest.mark.parametrize("shape", [(2, 6, 4), (2, 4, 6), (5, 3), (3, 5), (4, 4)])
+def test_ntk_gram_penalty_value_and_gradient(shape):
+    """The one-product gradient is the true one (``gradcheck``, both computation spaces), the value is the loops'."""
+    from sb3_simplified_q.common.regularizers import _SymmetricOffDiagonalSquaredSum
+
+    z = th.randn(*shape, dtype=th.float64, requires_grad=True)
+    assert th.autograd.gradcheck(_SymmetricOffDiagonalSquaredSum.apply, (z,))
+    rows = z.detach().reshape(-1, *shape[-2:])
+    n = shape[-2]
+    by_loops = sum(float(r[i] @ r[j]) ** 2 for r in rows for i in range(n) for j in range(n) if i != j) / n**2
+    penalty = ntk_gram_penalty(z)
+    assert penalty.dtype == th.float64 and penalty.item() == pytest.approx(by_loops, rel=1e-12)
+    # the rows' order does not matter, and ntk_penalty's gram mode is this function of the stacked features
+    half = n // 2
+    assert ntk_gram_penalty(z.flip(-2)).item() == pytest.approx(penalty.item(), rel=1e-12)
+    if n % 2 == 0:
+        stacked = ntk_penalty(z[..., :half, :], z[..., half:, :], mode="gram")
+        assert stacked.item() == pytest.approx(penalty.item(), rel=1e-12)
+
+
+def test_ntk_gram_penalty_under_bf16_autocast():
+    """Products in bfloat16, sums and the gradient in the input's float32: within 1% of float32."""
+    z = (th.randn(2, 64, 96) * 0.3).requires_grad_(True)
+    exact = ntk_gram_penalty(z)
+    (grad_exact,) = th.autograd.grad(exact, z)
+    with th.autocast("cpu", dtype=th.bfloat16):
+        approx = ntk_gram_penalty(z)
+    (grad_approx,) = th.autograd.grad(approx, z)
+    assert approx.dtype == th.float32 and grad_approx.dtype == th.float32
+    assert approx.item() == pytest.approx(exact.item(), rel=1e-2)
+    assert ((grad_approx - grad_exact).norm() / grad_exact.norm()).item() < 2e-2

@@ -10,6 +10,7 @@ critics).
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch as th
 
@@ -38,13 +39,58 @@ def ntk_penalty(phi_a: th.Tensor, phi_b: th.Tensor, mode: str = "gram") -> th.Te
     if phi_a.shape != phi_b.shape:
         raise ValueError(f"phi_a and phi_b must have the same shape, got {tuple(phi_a.shape)} and {tuple(phi_b.shape)}")
     if mode == "gram":
-        z = th.cat([phi_a, phi_b], dim=-2)
-        n_rows = z.shape[-2]
-        return (_off_diagonal_squared_sum(z, z) / n_rows**2).sum()
+        return ntk_gram_penalty(th.cat([phi_a, phi_b], dim=-2))
     batch = phi_a.shape[-2]
     if batch < 2:
         raise ValueError("ntk_penalty(mode='cross') needs a batch of at least 2 transitions")
     return (_off_diagonal_squared_sum(phi_a, phi_b) / (batch * (batch - 1))).sum()
+
+
+def ntk_gram_penalty(z: th.Tensor) -> th.Tensor:
+    """
+    The ``"gram"`` NTK penalty of stacked features ``z = [phi_a; phi_b]``: the mean over all ``n**2`` entries of the
+    squared Gram matrix ``(z z^T)**2`` without its diagonal. It depends on the set of rows, not on their order, so a
+    caller whose features already lie side by side passes a view of them (no concatenation).
+
+    :param z: Features of shape ``(..., n, d)``
+    :return: Scalar penalty (summed over leading ensemble dimensions)
+    """
+    n_rows = z.shape[-2]
+    return (_SymmetricOffDiagonalSquaredSum.apply(z) / n_rows**2).sum()
+
+
+class _SymmetricOffDiagonalSquaredSum(th.autograd.Function):
+    """
+    ``sum_{i != j} (z_i^T z_j)**2`` per leading index with its gradient ``4 (G - diag(G)) z`` (``G = z z^T``) in one
+    matrix product; autograd of ``_off_diagonal_squared_sum(z, z)`` would take two and sum them. Computed, as there,
+    in the space that is smaller: ``G`` (``n x n``) or ``M = z^T z`` (``d x d``, gradient ``4 (z M - |z_i|^2 z_i)``).
+    The products run in the dtype autocast gives them (bfloat16 under ``mixed_precision="bf16"``), the sums in float32;
+    the gradient has ``z``'s dtype.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, z: th.Tensor) -> th.Tensor:
+        n_rows, dim = z.shape[-2], z.shape[-1]
+        if dim < n_rows:
+            gram = z.transpose(-1, -2) @ z  # (..., d, d)
+        else:
+            gram = z @ z.transpose(-1, -2)  # (..., n, n)
+        compute = z.to(gram.dtype)  # the product's dtype: bfloat16 under autocast
+        wide = th.promote_types(gram.dtype, th.float32)  # the sums' dtype: at least float32
+        squared_norms = (compute.to(wide) ** 2).sum(dim=-1)  # (..., n)
+        full = (gram.to(wide) ** 2).sum(dim=(-1, -2))
+        ctx.save_for_backward(compute, gram, squared_norms)
+        ctx.input_dtype = z.dtype
+        return full - (squared_norms**2).sum(dim=-1)
+
+    @staticmethod
+    def backward(ctx: Any, grad_output: th.Tensor) -> th.Tensor:
+        compute, gram, squared_norms = ctx.saved_tensors
+        n_rows, dim = compute.shape[-2], compute.shape[-1]
+        product = compute @ gram if dim < n_rows else gram @ compute  # z M or G z
+        wide = squared_norms.dtype
+        grad = 4 * (product.to(wide) - squared_norms.unsqueeze(-1) * compute.to(wide))
+        return (grad_output[..., None, None] * grad).to(ctx.input_dtype)
 
 
 def _off_diagonal_squared_sum(x: th.Tensor, y: th.Tensor) -> th.Tensor:
@@ -56,13 +102,14 @@ def _off_diagonal_squared_sum(x: th.Tensor, y: th.Tensor) -> th.Tensor:
     """
     n_rows, dim = x.shape[-2], x.shape[-1]
     diagonal = ((x * y).sum(dim=-1) ** 2).sum(dim=-1)
-    if dim < n_rows:  # (under autocast the products may run in bfloat16; the sums are taken in float32)
-        gram_x = (x.transpose(-1, -2) @ x).float()
-        gram_y = gram_x if y is x else (y.transpose(-1, -2) @ y).float()
+    wide = th.promote_types(x.dtype, th.float32)  # (under autocast the products may run in bfloat16, the sums do not)
+    if dim < n_rows:
+        gram_x = (x.transpose(-1, -2) @ x).to(wide)
+        gram_y = gram_x if y is x else (y.transpose(-1, -2) @ y).to(wide)
         full = (gram_x * gram_y).sum(dim=(-1, -2))
     else:
-        full = ((x @ y.transpose(-1, -2)).float() ** 2).sum(dim=(-1, -2))
-    return full - diagonal.float()
+        full = ((x @ y.transpose(-1, -2)).to(wide) ** 2).sum(dim=(-1, -2))
+    return full - diagonal.to(wide)
 
 
 def dr3_penalty(phi: th.Tensor, phi_next: th.Tensor) -> th.Tensor:

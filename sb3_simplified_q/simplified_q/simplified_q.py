@@ -28,6 +28,7 @@ from sb3_simplified_q.common.regularizers import (
     cql_penalty,
     dr3_penalty,
     feature_dot_abs_mean,
+    ntk_gram_penalty,
     ntk_penalty,
     uniform_log_density,
 )
@@ -418,18 +419,18 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         tb_log_name: str = "run",
         progress_bar: bool = False,
     ) -> tuple[int, BaseCallback]:
-        if not hasattr(self.replay_buffer, "truncate_last_trajectory"):  # SB3's buffers: SB3's own truncation
-            return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
-        # SB3's optimize_memory_usage=True marks the last stored step as done when a new run resets the env; the
-        # package's buffers store observations once anyway and take the same care of the running episodes
-        optimize_memory_usage, self.optimize_memory_usage = self.optimize_memory_usage, False
-        try:
-            if optimize_memory_usage and reset_num_timesteps and self.replay_buffer.online_size() > 0:
-                warnings.warn(TRUNCATION_WARNING)
-                self.replay_buffer.truncate_last_trajectory()
-            return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
-        finally:
-            self.optimize_memory_usage = optimize_memory_usage
+        # With optimize_memory_usage SB3 marks the last stored step as done when a new run resets the env. It looks at
+        # the buffer's pos and full, which the package's buffers leave at 0 and False (their stores keep positions of
+        # their own): they end the running episodes here instead
+        if (
+            self.optimize_memory_usage
+            and reset_num_timesteps
+            and hasattr(self.replay_buffer, "truncate_last_trajectory")
+            and self.replay_buffer.online_size() > 0
+        ):
+            warnings.warn(TRUNCATION_WARNING)
+            self.replay_buffer.truncate_last_trajectory()
+        return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
 
     @property
     def lr_schedule(self) -> Schedule:
@@ -560,7 +561,11 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
                 assert phi_next is not None
                 assert phi_uniform is not None
                 with self._gram_autocast():
-                    ntk_loss = ntk_penalty(phi_next, phi_uniform, mode=self.ntk_mode)
+                    if self.ntk_mode == "gram" and n_proposed == 1:
+                        # [Phi(s, a_u); Phi(s_n, a_n)] lie side by side in the joint forward pass: a view, no copy
+                        ntk_loss = ntk_gram_penalty(phi_all[:, n_batch:])
+                    else:
+                        ntk_loss = ntk_penalty(phi_next, phi_uniform, mode=self.ntk_mode)
                 critic_loss = critic_loss + self.ntk_coef * ntk_loss
             if self.dr3_coef > 0:
                 assert phi_next is not None
@@ -623,7 +628,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
 
     def _gram_autocast(self) -> Any:
         """Autocast of the NTK Gram products: bfloat16 with ``mixed_precision="bf16"`` (sums stay in float32)."""
-        dtype = MIXED_PRECISION.get(getattr(self.policy, "mixed_precision", None))
+        dtype = MIXED_PRECISION.get(self.policy.mixed_precision)
         return th.autocast(self.device.type, dtype=dtype) if dtype is not None else nullcontext()
 
     def _sample_policy(self, observations: Any, next_observations: Any) -> tuple[th.Tensor, th.Tensor]:
@@ -654,7 +659,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         assert self.log_cql_weight is not None
         assert self.cql_weight_optimizer is not None
         assert self.cql_target_gap is not None
-        cql_weight = self.log_cql_weight.exp().clamp(0.0, 1e6)
+        cql_weight = self.log_cql_weight.exp().clamp(max=1e6)
         weight_loss = -(cql_weight * (self.cql_alpha * penalty_per_critic - self.cql_target_gap)).sum()
         self.cql_weight_optimizer.zero_grad()
         weight_loss.backward()
