@@ -11,7 +11,8 @@ Gradient updates per second of the learners, measured in one run so that the rat
     end to end (E2E, an encoder each for actor and critic), timed over fewer updates and scaled to 60; a torch profile
     of the bf16 update, its CPU time by op group.
 [d] bf16 autocast vs float32 on the same blocks, fused vs default Adam on the paper block; the batched critic ensemble
-    vs a loop over critics; the latent cache's encoding of one frame in float32 and under bf16 autocast.
+    vs a loop over critics; the NTK gram penalty's one-product gradient vs autograd of its pair form; the latent
+    cache's encoding of one frame in float32 and under bf16 autocast.
 
 Elsewhere only ``train()`` is timed (sampling included), on buffers filled with random data beforehand. FLOP counts
 are analytic (``paper_block_gflop``), not measured.
@@ -43,6 +44,7 @@ from sb3_simplified_q import SimplifiedQ
 from sb3_simplified_q.common.datasets import DemoDataset, Episode
 from sb3_simplified_q.common.extractors import ImageEncoder, image_policy_kwargs, save_encoder
 from sb3_simplified_q.common.latent_cache import LatentCacheReplayBuffer
+from sb3_simplified_q.common.regularizers import _off_diagonal_squared_sum, ntk_gram_penalty
 from sb3_simplified_q.simplified_q.policies import make_feature_trunk
 
 #: The paper's update (CQL penalty, beta 0.2, 3-step returns, no target critic): what "auto" gives with demos, set here
@@ -366,6 +368,25 @@ def main() -> None:
                 name = "bf16" if dtype is not None else "fp32"
                 line.append(f"{name} loop {t_loop * 1e3:.1f} ms, batched {t_batched * 1e3:.1f} ms ({t_loop / t_batched:.2f}x)")
             print(f"[d] twin critic trunk {widths[0]}x{widths[1]}, {batch} rows, forward + backward: " + "; ".join(line))
+        z = (th.randn(2, 2 * 512, 2048) * 0.1).requires_grad_(True)  # [Phi(s, a_u); Phi(s_n, a_n)] of the paper's block
+        ntk = {}
+        for name, penalty in (
+            ("pair form, autograd", lambda: _off_diagonal_squared_sum(z, z)),
+            ("one product", lambda: ntk_gram_penalty(z)),
+        ):
+            for dtype in ("fp32", "bf16"):
+                context = th.autocast("cpu", th.bfloat16) if dtype == "bf16" else contextlib.nullcontext()
+
+                def run(penalty=penalty, context=context) -> None:
+                    with context:
+                        value = penalty().sum()
+                    value.backward()
+
+                ntk[f"{name} {dtype}"] = best_seconds(run, rep + 2, 3)
+        print(
+            "[d] NTK gram penalty, 2 critics x 1024 rows x 2048, forward + backward: "
+            + ", ".join(f"{name} {1e3 * t:.1f} ms" for name, t in ntk.items())
+        )
         buffer = frozen(256).replay_buffer
         frame = {"image": np.zeros((1, *buffer.image_observation_space["image"].shape), np.uint8)}
         encode = {}
