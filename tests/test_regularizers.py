@@ -66,7 +66,7 @@ def test_ntk_bad_input():
         ntk_penalty(PHI_A, PHI_B, mode="nope")
     with pytest.raises(ValueError, match="same shape"):
         ntk_penalty(PHI_A, PHI_B[:1])
-    with pytest.raises(ValueError, match="at least 2"):
+    with pytest.raises(ValueError, match=r"^ntk_penalty\(mode='cross'\) needs a batch of at least 2 transitions$"):
         ntk_penalty(PHI_A[:1], PHI_B[:1], mode="cross")
 
 
@@ -239,3 +239,45 @@ def test_ntk_gram_penalty_under_bf16_autocast():
     assert approx.dtype == th.float32 and grad_approx.dtype == th.float32
     assert approx.item() == pytest.approx(exact.item(), rel=1e-2)
     assert ((grad_approx - grad_exact).norm() / grad_exact.norm()).item() < 2e-2
+
+
+def _bf16_full_sum(x: th.Tensor, y: th.Tensor) -> float:
+    """``||x y^T||_F^2`` from bfloat16 products, in the space the penalties use (``x^T x`` when narrower), in float64."""
+    xb, yb = x.bfloat16(), y.bfloat16()
+    if x.shape[-1] < x.shape[-2]:
+        return float(((xb.transpose(-1, -2) @ xb).double() * (yb.transpose(-1, -2) @ yb).double()).sum())
+    return float(((xb @ yb.transpose(-1, -2)).double() ** 2).sum())
+
+
+@pytest.mark.parametrize("shape", [(2, 40, 24), (2, 24, 40)])
+def test_penalties_sum_bf16_products_in_float32(shape):
+    """Under bf16 autocast the products are bfloat16 but their squares are summed in float32: a bfloat16 sum is off
+    by about 1e-3, these agree with a float64 sum of the same products to 1e-5."""
+    from sb3_simplified_q.common.regularizers import _off_diagonal_squared_sum
+
+    x, y = th.randn(*shape), th.randn(*shape)
+    with th.autocast("cpu", dtype=th.bfloat16):
+        same = _off_diagonal_squared_sum(x, x)
+        cross = _off_diagonal_squared_sum(x, y)
+        gram = ntk_gram_penalty(x)
+    # the diagonal: of the float32 features in the pair form, of the bfloat16-rounded ones in the one-product form
+    diagonal_same = float(((x.double() ** 2).sum(-1) ** 2).sum())
+    diagonal_cross = float(((x.double() * y.double()).sum(-1) ** 2).sum())
+    diagonal_rounded = float(((x.bfloat16().double() ** 2).sum(-1) ** 2).sum())
+    assert same.dtype == cross.dtype == gram.dtype == th.float32
+    assert same.sum().item() == pytest.approx(_bf16_full_sum(x, x) - diagonal_same, rel=1e-5)
+    assert cross.sum().item() == pytest.approx(_bf16_full_sum(x, y) - diagonal_cross, rel=1e-5)
+    assert gram.item() * shape[-2] ** 2 == pytest.approx(_bf16_full_sum(x, x) - diagonal_rounded, rel=1e-5)
+
+
+def test_ntk_gram_gradient_under_bf16_autocast_is_the_bf16_products_in_float32():
+    z = th.randn(2, 24, 40).requires_grad_(True)
+    with th.autocast("cpu", dtype=th.bfloat16):
+        penalty = ntk_gram_penalty(z)
+    (grad,) = th.autograd.grad(penalty, z)
+    zb = z.detach().bfloat16()
+    gram = zb @ zb.transpose(-1, -2)
+    norms = (zb.double() ** 2).sum(-1, keepdim=True)
+    expected = 4 * ((gram @ zb).double() - norms * zb.double()) / 24**2
+    assert grad.dtype == th.float32
+    th.testing.assert_close(grad.double(), expected, rtol=1e-5, atol=1e-6)

@@ -64,8 +64,8 @@ class _SymmetricOffDiagonalSquaredSum(th.autograd.Function):
     ``sum_{i != j} (z_i^T z_j)**2`` per leading index with its gradient ``4 (G - diag(G)) z`` (``G = z z^T``) in one
     matrix product; autograd of ``_off_diagonal_squared_sum(z, z)`` would take two and sum them. Computed, as there,
     in the space that is smaller: ``G`` (``n x n``) or ``M = z^T z`` (``d x d``, gradient ``4 (z M - |z_i|^2 z_i)``).
-    The products run in the dtype autocast gives them (bfloat16 under ``mixed_precision="bf16"``), the sums in float32;
-    the gradient has ``z``'s dtype.
+    The products run in the dtype autocast gives them (bfloat16 under ``mixed_precision="bf16"``), the sums in at least
+    float32; the gradient has ``z``'s dtype.
     """
 
     @staticmethod
@@ -80,7 +80,6 @@ class _SymmetricOffDiagonalSquaredSum(th.autograd.Function):
         squared_norms = (compute.to(wide) ** 2).sum(dim=-1)  # (..., n)
         full = (gram.to(wide) ** 2).sum(dim=(-1, -2))
         ctx.save_for_backward(compute, gram, squared_norms)
-        ctx.input_dtype = z.dtype
         return full - (squared_norms**2).sum(dim=-1)
 
     @staticmethod
@@ -88,9 +87,8 @@ class _SymmetricOffDiagonalSquaredSum(th.autograd.Function):
         compute, gram, squared_norms = ctx.saved_tensors
         n_rows, dim = compute.shape[-2], compute.shape[-1]
         product = compute @ gram if dim < n_rows else gram @ compute  # z M or G z
-        wide = squared_norms.dtype
-        grad = 4 * (product.to(wide) - squared_norms.unsqueeze(-1) * compute.to(wide))
-        return (grad_output[..., None, None] * grad).to(ctx.input_dtype)
+        # (the float32 squared norms widen the difference; autograd returns the gradient in z's dtype)
+        return grad_output[..., None, None] * 4 * (product - squared_norms.unsqueeze(-1) * compute)
 
 
 def _off_diagonal_squared_sum(x: th.Tensor, y: th.Tensor) -> th.Tensor:
@@ -105,11 +103,11 @@ def _off_diagonal_squared_sum(x: th.Tensor, y: th.Tensor) -> th.Tensor:
     wide = th.promote_types(x.dtype, th.float32)  # (under autocast the products may run in bfloat16, the sums do not)
     if dim < n_rows:
         gram_x = (x.transpose(-1, -2) @ x).to(wide)
-        gram_y = gram_x if y is x else (y.transpose(-1, -2) @ y).to(wide)
+        gram_y = gram_x if y is x else y.transpose(-1, -2) @ y  # (widened in the product with gram_x)
         full = (gram_x * gram_y).sum(dim=(-1, -2))
     else:
         full = ((x @ y.transpose(-1, -2)).to(wide) ** 2).sum(dim=(-1, -2))
-    return full - diagonal.to(wide)
+    return full - diagonal  # (promoted to the sums' dtype)
 
 
 def dr3_penalty(phi: th.Tensor, phi_next: th.Tensor) -> th.Tensor:
