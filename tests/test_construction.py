@@ -610,3 +610,13 @@ def test_the_latent_cache_gets_the_policy_encoder():
         "MultiInputPolicy", DictImageEnv(), buffer_size=10, replay_buffer_class=LatentCacheReplayBuffer, policy_kwargs=kwargs
     )
     assert model.replay_buffer.encoder is model.policy.latent_encoder()
+
+
+def test_presets_show_simplified_q_arguments():
+    import inspect
+
+    from sb3_simplified_q import CQL, DR3, SACLN, CrossQCQL
+
+    for preset in (CQL, DR3, SACLN, CrossQCQL):
+        assert inspect.signature(preset.__init__) == inspect.signature(SimplifiedQ.__init__)
+        assert preset.__init__.__name__ == "__init__" and preset.__init__.__wrapped__ is SimplifiedQ.__init__

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager, nullcontext
@@ -313,13 +314,13 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
             # A named baseline: the same algorithm with other defaults; explicit arguments win
             base_init = cls.__init__
 
+            @functools.wraps(base_init)  # (help() and inspect.signature show SimplifiedQ's arguments)
             def __init__(self, policy: Any, env: Any = None, **init_kwargs: Any) -> None:
                 kwargs = {**cls.preset, **init_kwargs}
                 if "policy_kwargs" in cls.preset:
                     kwargs["policy_kwargs"] = {**cls.preset["policy_kwargs"], **(init_kwargs.get("policy_kwargs") or {})}
                 base_init(self, policy, env, **kwargs)
 
-            __init__.__doc__ = base_init.__doc__
             cls.__init__ = __init__  # type: ignore[method-assign]
 
     def _setup_model(self) -> None:
