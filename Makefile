@@ -29,7 +29,7 @@ bench:
 	$(PYTHON) scripts/bench_env.py
 
 # Mutation testing of the update, the regularisers, the buffers and BC (docs/testing.md); not part of `make test`.
-# The mutated files and the test subset are in pyproject.toml's [tool.mutmut] (timeouts: mutmut's defaults);
+# The mutated files and the test subset are in pyproject.toml's [tool.mutmut] (and the timeout multiplier);
 # MUTANTS selects some of them, e.g. `make mutation MUTANTS='sb3_simplified_q.bc.*'`.
 MUTANTS ?=
 mutation:
