@@ -249,3 +249,12 @@ def test_hilp_pretraining_lowers_its_loss(tmp_path):
     extractor = ImageDictExtractor(space, encoder_mode="frozen", encoder_checkpoint=tmp_path / "hilp.pt")
     images = th.as_tensor(moving_square_dataset().episodes[0].observations["image"][:3]).float()
     assert th.allclose(extractor({"image": images}), encoder(images.permute(0, 3, 1, 2) / 255.0), atol=1e-6)
+
+
+def test_encode_images_returns_float32_under_bf16_autocast():
+    extractor = ImageDictExtractor(SPACE, encoder_mode="random", **SMALL_ENCODER)
+    images = np.zeros((3, 3, 64, 64), np.uint8)
+    with th.autocast("cpu", dtype=th.bfloat16):
+        latents = extractor.encode_images("image", images)
+    assert latents.dtype == np.float32 and latents.shape == (3, 8)
+    np.testing.assert_allclose(latents, extractor.encode_images("image", images), rtol=0.05, atol=0.02)

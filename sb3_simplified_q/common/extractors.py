@@ -267,7 +267,7 @@ class ImageDictExtractor(BaseFeaturesExtractor):
             return np.zeros((0, self.encoders[key].latent_dim), dtype=np.float32)
         device = next(self.encoders[key].parameters()).device
         latents = [
-            self._encode(key, th.as_tensor(images[start : start + batch_size], device=device)).cpu().numpy()
+            self._encode(key, th.as_tensor(images[start : start + batch_size], device=device)).float().cpu().numpy()
             for start in range(0, len(images), batch_size)
         ]
         return np.concatenate(latents).astype(np.float32, copy=False)
