@@ -219,15 +219,13 @@ def profile_shares(model, n_updates: int) -> list[str]:
 def trunk_seconds(make: Callable[[], nn.Module], batch: int, input_dim: int, dtype: th.dtype | None, repeats: int) -> float:
     """Best time of a forward + backward pass of a critic trunk."""
     trunk, x = make(), th.randn(batch, input_dim)
-    best = float("inf")
-    for attempt in range(repeats + 1):
-        start = time.perf_counter()
+
+    def run() -> None:
         with th.autocast("cpu", dtype=dtype or th.float32, enabled=dtype is not None):
             out = trunk(x)
         out.float().sum().backward()
-        if attempt > 0:
-            best = min(best, time.perf_counter() - start)
-    return best
+
+    return best_seconds(run, repeats, 1)
 
 
 def main() -> None:
@@ -388,11 +386,11 @@ def main() -> None:
             + ", ".join(f"{name} {1e3 * t:.1f} ms" for name, t in ntk.items())
         )
         buffer = frozen(256).replay_buffer
-        frame = {"image": np.zeros((1, *buffer.image_observation_space["image"].shape), np.uint8)}
+        frame = np.zeros((1, *buffer.image_observation_space["image"].shape), np.uint8)
         encode = {}
         for name, context in (("fp32", contextlib.nullcontext), ("bf16 autocast", lambda: th.autocast("cpu", th.bfloat16))):
             with context():
-                encode[name] = best_seconds(lambda: buffer.latents("image", frame["image"]), rep + 2, 10)
+                encode[name] = best_seconds(lambda: buffer.latents("image", frame), rep + 2, 10)
         print(
             f"[d] latent cache, encoding of one frame ({buffer.n_copies} images: it and its shifted copies): "
             + ", ".join(f"{name} {1e3 * t:.2f} ms" for name, t in encode.items())

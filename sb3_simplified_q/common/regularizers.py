@@ -103,7 +103,7 @@ def _off_diagonal_squared_sum(x: th.Tensor, y: th.Tensor) -> th.Tensor:
     wide = th.promote_types(x.dtype, th.float32)  # (under autocast the products may run in bfloat16, the sums do not)
     if dim < n_rows:
         gram_x = (x.transpose(-1, -2) @ x).to(wide)
-        gram_y = gram_x if y is x else y.transpose(-1, -2) @ y  # (widened in the product with gram_x)
+        gram_y = y.transpose(-1, -2) @ y  # (widened in the product with gram_x)
         full = (gram_x * gram_y).sum(dim=(-1, -2))
     else:
         full = ((x @ y.transpose(-1, -2)).to(wide) ** 2).sum(dim=(-1, -2))
