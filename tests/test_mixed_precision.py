@@ -65,7 +65,8 @@ def test_bf16_runs_the_mlps_in_bf16_with_fp32_state():
     q, phi = sq.critic.q_and_features(sq.critic.embed(obs), th.zeros(4, 1))
     sq.actor(obs)
     assert set(dtypes) == {th.bfloat16}
-    assert q.dtype == phi.dtype == th.float32  # the heads, the losses and what the regularisers see are float32
+    assert q.dtype == th.float32  # the heads and the losses are float32
+    assert phi.dtype == th.bfloat16  # the features stay in the trunk's dtype: the Gram products take them as they are
     sq.train(gradient_steps=2, batch_size=32)
     assert all(p.dtype == th.float32 for p in sq.policy.parameters())
     for optimizer in (sq.actor.optimizer, sq.critic.optimizer):
@@ -79,3 +80,37 @@ def test_mixed_precision_saved_and_checked(tmp_path):
     assert SimplifiedQ.load(tmp_path / "bf16").policy.mixed_precision == "bf16"
     with pytest.raises(ValueError, match="mixed_precision"):
         model("fp8")
+
+
+@pytest.mark.parametrize("shared", [True, False])
+@pytest.mark.parametrize("in_features", [12, 1100])  # below and above the width of the padded weight gradient
+def test_cpu_bf16_ensemble_linear_matches_autocast(shared, in_features):
+    """The CPU bf16 path of EnsembleLinear (its own backward) against autograd of the same product under autocast:
+    outputs equal, gradients within bfloat16 rounding of each other and far from those of a wrong formula."""
+    th.manual_seed(0)
+    layer = EnsembleLinear(2, in_features, 24)
+    x = th.randn(40, in_features) if shared else th.randn(2, 40, in_features)
+    g = th.randn(2, 40, 24)
+
+    def grads(custom: bool) -> tuple[th.Tensor, ...]:
+        inputs = x.clone().requires_grad_(True)
+        layer.zero_grad()
+        with th.autocast("cpu", dtype=th.bfloat16):
+            if custom:
+                out = layer(inputs)
+            else:
+                members = inputs.expand(2, -1, -1) if shared else inputs
+                out = th.baddbmm(layer.bias, members, layer.weight)
+        assert out.dtype == th.bfloat16
+        out.backward(g.bfloat16())
+        return out.detach(), inputs.grad, layer.weight.grad.clone(), layer.bias.grad.clone()
+
+    found, expected = grads(True), grads(False)
+    assert th.equal(found[0], expected[0])
+    for a, b in zip(found[1:], expected[1:]):
+        assert a.dtype == b.dtype == th.float32
+        th.testing.assert_close(a, b, rtol=2e-2, atol=2e-2 * b.abs().max().item())
+    # the bias gradient is the batch sum of the output gradient, the weight gradient x^T g
+    th.testing.assert_close(found[3], g.bfloat16().float().sum(dim=1, keepdim=True), rtol=1e-2, atol=5e-2)
+    members = (x.expand(2, -1, -1) if shared else x).bfloat16().float()
+    th.testing.assert_close(found[2], members.mT @ g.bfloat16().float(), rtol=1e-2, atol=5e-2)

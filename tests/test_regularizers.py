@@ -263,11 +263,16 @@ def test_penalties_sum_bf16_products_in_float32(shape):
     # the diagonal: of the float32 features in the pair form, of the bfloat16-rounded ones in the one-product form
     diagonal_same = float(((x.double() ** 2).sum(-1) ** 2).sum())
     diagonal_cross = float(((x.double() * y.double()).sum(-1) ** 2).sum())
-    diagonal_rounded = float(((x.bfloat16().double() ** 2).sum(-1) ** 2).sum())
     assert same.dtype == cross.dtype == gram.dtype == th.float32
     assert same.sum().item() == pytest.approx(_bf16_full_sum(x, x) - diagonal_same, rel=1e-5)
     assert cross.sum().item() == pytest.approx(_bf16_full_sum(x, y) - diagonal_cross, rel=1e-5)
-    assert gram.item() * shape[-2] ** 2 == pytest.approx(_bf16_full_sum(x, x) - diagonal_rounded, rel=1e-5)
+    xb = x.bfloat16()
+    if shape[-1] < shape[-2]:  # the d x d form: less the diagonal of the bfloat16-rounded features
+        expected = _bf16_full_sum(x, x) - float(((xb.double() ** 2).sum(-1) ** 2).sum())
+    else:  # the n x n form: the off-diagonal bfloat16 products alone
+        products = (xb @ xb.transpose(-1, -2)).double()
+        expected = float((products**2).sum() - (products.diagonal(dim1=-2, dim2=-1) ** 2).sum())
+    assert gram.item() * shape[-2] ** 2 == pytest.approx(expected, rel=1e-5)
 
 
 def test_ntk_gram_gradient_under_bf16_autocast_is_the_bf16_products_in_float32():
@@ -277,7 +282,11 @@ def test_ntk_gram_gradient_under_bf16_autocast_is_the_bf16_products_in_float32()
     (grad,) = th.autograd.grad(penalty, z)
     zb = z.detach().bfloat16()
     gram = zb @ zb.transpose(-1, -2)
-    norms = (zb.double() ** 2).sum(-1, keepdim=True)
-    expected = 4 * ((gram @ zb).double() - norms * zb.double()) / 24**2
+    gram.diagonal(dim1=-2, dim2=-1).zero_()
+    expected = 4 * (gram @ zb).double() / 24**2
     assert grad.dtype == th.float32
-    th.testing.assert_close(grad.double(), expected, rtol=1e-5, atol=1e-6)
+    # the bfloat16 product, scaled and rounded once more to bfloat16 (relative error at most 2**-8)
+    th.testing.assert_close(grad.double(), expected, rtol=2**-8, atol=1e-6)
+    # not the gradient with the diagonal left in
+    full = 4 * ((zb @ zb.transpose(-1, -2)) @ zb).double() / 24**2
+    assert not th.allclose(grad.double(), full, rtol=1e-2)

@@ -110,7 +110,8 @@ def critic_outputs(critic: Any, observations: Any, actions: th.Tensor) -> tuple[
     :return: Q-values ``(n_critics, B)`` and features ``(n_critics, B, d)``
     """
     with _eval_mode(critic):
-        return critic.q_and_features(critic.embed(observations), actions)
+        q_values, features = critic.q_and_features(critic.embed(observations), actions)
+    return q_values, features.float()
 
 
 def critic_diagnostics(critic: Any, observations: Any, actions: th.Tensor, gamma: float) -> dict[str, float]:

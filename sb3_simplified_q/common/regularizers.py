@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import numpy as np
 import torch as th
 
 NTK_MODES = ("gram", "cross")
@@ -63,32 +64,42 @@ class _SymmetricOffDiagonalSquaredSum(th.autograd.Function):
     """
     ``sum_{i != j} (z_i^T z_j)**2`` per leading index with its gradient ``4 (G - diag(G)) z`` (``G = z z^T``) in one
     matrix product; autograd of ``_off_diagonal_squared_sum(z, z)`` would take two and sum them. Computed, as there,
-    in the space that is smaller: ``G`` (``n x n``) or ``M = z^T z`` (``d x d``, gradient ``4 (z M - |z_i|^2 z_i)``).
-    The products run in the dtype autocast gives them (bfloat16 under ``mixed_precision="bf16"``), the sums in at least
-    float32; the gradient has ``z``'s dtype.
+    in the space that is smaller: ``G`` (``n x n``) with its diagonal zeroed, or ``M = z^T z`` (``d x d``, gradient
+    ``4 (z M - |z_i|^2 z_i)``). The products run in the dtype autocast gives them (bfloat16 under
+    ``mixed_precision="bf16"``), the sums in at least float32; the gradient has ``z``'s dtype.
     """
 
     @staticmethod
     def forward(ctx: Any, z: th.Tensor) -> th.Tensor:
         n_rows, dim = z.shape[-2], z.shape[-1]
-        if dim < n_rows:
-            gram = z.transpose(-1, -2) @ z  # (..., d, d)
-        else:
+        wide = th.promote_types(z.dtype, th.float32)  # the sums' dtype: at least float32
+        if dim >= n_rows:
+            z = z.contiguous()  # (a strided view, as the training step passes, makes the CPU product 4x slower)
             gram = z @ z.transpose(-1, -2)  # (..., n, n)
+            gram.diagonal(dim1=-2, dim2=-1).zero_()  # the off-diagonal entries alone: no difference of large sums
+            ctx.save_for_backward(z.to(gram.dtype), gram)
+            return (gram.to(wide) ** 2).sum(dim=(-1, -2))
+        gram = z.transpose(-1, -2) @ z  # (..., d, d)
         compute = z.to(gram.dtype)  # the product's dtype: bfloat16 under autocast
-        wide = th.promote_types(gram.dtype, th.float32)  # the sums' dtype: at least float32
         squared_norms = (compute.to(wide) ** 2).sum(dim=-1)  # (..., n)
-        full = (gram.to(wide) ** 2).sum(dim=(-1, -2))
         ctx.save_for_backward(compute, gram, squared_norms)
-        return full - (squared_norms**2).sum(dim=-1)
+        return (gram.to(wide) ** 2).sum(dim=(-1, -2)) - (squared_norms**2).sum(dim=-1)
 
     @staticmethod
     def backward(ctx: Any, grad_output: th.Tensor) -> th.Tensor:
-        compute, gram, squared_norms = ctx.saved_tensors
-        n_rows, dim = compute.shape[-2], compute.shape[-1]
-        product = compute @ gram if dim < n_rows else gram @ compute  # z M or G z
+        compute, gram, *rest = ctx.saved_tensors
+        scale = 4 * grad_output[..., None, None]
+        if not rest:  # G without its diagonal: the gradient is one product, scaled in place
+            product = gram @ compute
+            if product.device.type != "cpu":
+                return product.mul_(scale)
+            # (on CPU by Python scalars: a float32 tensor would make the bfloat16 product go through a float32 copy)
+            for index, value in np.ndenumerate(scale.reshape(scale.shape[:-2]).numpy()):
+                product[index].mul_(float(value))
+            return product
+        (squared_norms,) = rest
         # (the float32 squared norms widen the difference; autograd returns the gradient in z's dtype)
-        return grad_output[..., None, None] * 4 * (product - squared_norms.unsqueeze(-1) * compute)
+        return scale * (compute @ gram - squared_norms.unsqueeze(-1) * compute)
 
 
 def _off_diagonal_squared_sum(x: th.Tensor, y: th.Tensor) -> th.Tensor:

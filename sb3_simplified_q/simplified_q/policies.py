@@ -29,23 +29,26 @@ MIXED_PRECISION = {None: None, "bf16": th.bfloat16}
 
 class MixedPrecisionSequential(nn.Sequential):
     """
-    ``nn.Sequential`` run under ``torch.autocast`` to ``autocast_dtype`` (``None``: in full precision) that returns
-    float32: the matrix products run in bfloat16 while parameters, gradients, optimiser state and the losses computed
-    from the output stay float32. The state dict is that of ``nn.Sequential``.
+    ``nn.Sequential`` run under ``torch.autocast`` to ``autocast_dtype`` (``None``: in full precision): the matrix
+    products run in bfloat16 while parameters, gradients and optimiser state stay float32. The state dict is that of
+    ``nn.Sequential``.
 
     :param layers: The layers
     :param autocast_dtype: Autocast dtype (``torch.bfloat16``) or ``None``
+    :param float_output: Return float32 (else the output keeps the dtype of the last layer, bfloat16 under autocast)
     """
 
-    def __init__(self, *layers: nn.Module, autocast_dtype: th.dtype | None = None):
+    def __init__(self, *layers: nn.Module, autocast_dtype: th.dtype | None = None, float_output: bool = True):
         super().__init__(*layers)
         self.autocast_dtype = autocast_dtype
+        self.float_output = float_output
 
     def forward(self, x: th.Tensor) -> th.Tensor:
         if self.autocast_dtype is None:
             return super().forward(x)
         with th.autocast(x.device.type, dtype=self.autocast_dtype):
-            return super().forward(x).float()
+            out = super().forward(x)
+        return out.float() if self.float_output else out
 
 
 class EnsembleLinear(nn.Module):
@@ -70,9 +73,65 @@ class EnsembleLinear(nn.Module):
         :param x: Input shared by every member ``(B, in_features)`` or one per member ``(n_members, B, in_features)``
         :return: ``(n_members, B, out_features)``
         """
+        if x.device.type == "cpu" and th.is_autocast_enabled("cpu") and th.get_autocast_dtype("cpu") == th.bfloat16:
+            return _CpuBf16EnsembleLinear.apply(x, self.weight, self.bias)
         if x.dim() == 2:
             x = x.expand(self.weight.shape[0], -1, -1)
         return th.baddbmm(self.bias, x, self.weight)
+
+
+#: Input widths from which the CPU bf16 weight gradient reads its input through a padded copy (see ``_with_ones``)
+PADDED_WEIGHT_GRAD_MIN_WIDTH = 1024
+
+
+def _with_ones(x: th.Tensor) -> th.Tensor:
+    """
+    ``[x, 1]`` (``(..., n, d + 1)``): ``[x, 1]^T g`` is the weight gradient with the bias gradient as its last row,
+    in one product. From ``d = PADDED_WEIGHT_GRAD_MIN_WIDTH`` it is a view of a buffer 16 columns wider: on CPU,
+    bfloat16 ``bmm(x.mT, g)`` with a contiguous ``x`` takes a path about half as fast as with a strided one
+    (measured at ``d = 2048``: 460 against 850 GFLOP/s, one thread, for a copy of about 1 ms); at ``d = 256`` the
+    strided path is the slower one.
+    """
+    dim = x.shape[-1]
+    buffer = x.new_empty((*x.shape[:-1], dim + (16 if dim >= PADDED_WEIGHT_GRAD_MIN_WIDTH else 1)))
+    buffer[..., :dim] = x
+    buffer[..., dim] = 1
+    return buffer[..., : dim + 1]
+
+
+class _CpuBf16EnsembleLinear(th.autograd.Function):
+    """
+    ``EnsembleLinear`` under CPU bfloat16 autocast, with autocast's arithmetic (bfloat16 products, float32
+    parameters and gradients) and its own backward, in which the weight and bias gradients are one product
+    (``_with_ones``).
+    """
+
+    @staticmethod
+    def forward(ctx: Any, x: th.Tensor, weight: th.Tensor, bias: th.Tensor) -> th.Tensor:
+        n_members = weight.shape[0]
+        compute = x.to(th.bfloat16)
+        weight_bf16 = weight.to(th.bfloat16)
+        members = compute.expand(n_members, -1, -1) if compute.dim() == 2 else compute
+        ctx.save_for_backward(compute, weight_bf16)
+        ctx.x_dtype = x.dtype
+        return th.baddbmm(bias.to(th.bfloat16), members, weight_bf16)
+
+    @staticmethod
+    def backward(ctx: Any, grad_output: th.Tensor) -> tuple[th.Tensor | None, ...]:
+        compute, weight_bf16 = ctx.saved_tensors
+        grad = grad_output.to(th.bfloat16)
+        grad_x = grad_weight = grad_bias = None
+        if ctx.needs_input_grad[0]:
+            grad_x = th.bmm(grad, weight_bf16.mT)
+            if compute.dim() == 2:  # the input shared by the members gets the sum of their gradients
+                grad_x = grad_x.sum(dim=0, dtype=th.float32)
+            grad_x = grad_x.to(ctx.x_dtype)
+        if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
+            members = compute.expand(weight_bf16.shape[0], -1, -1) if compute.dim() == 2 else compute
+            product = th.bmm(_with_ones(members).mT, grad).float()  # (n, in + 1, out): [weight; bias] gradients
+            grad_weight = product[:, :-1] if ctx.needs_input_grad[1] else None
+            grad_bias = product[:, -1:] if ctx.needs_input_grad[2] else None
+        return grad_x, grad_weight, grad_bias
 
 
 class EnsembleLayerNorm(nn.LayerNorm):
@@ -122,7 +181,8 @@ def make_feature_trunk(
     :param activation_fn: Activation after each hidden layer
     :param norm: ``None``, ``"layer"`` (SAC+LN) or ``"batch"`` (CrossQ's batch renormalisation)
     :param batch_norm_kwargs: Keyword arguments of ``BatchRenorm1d``
-    :param autocast_dtype: Run the trunk under autocast to this dtype (``None``: full precision)
+    :param autocast_dtype: Run the trunk under autocast to this dtype (``None``: full precision); the features it
+        returns are then in that dtype
     :return: The trunk
     """
     if norm not in CRITIC_NORMS:
@@ -139,7 +199,7 @@ def make_feature_trunk(
             layers.append(EnsembleBatchRenorm(n_critics, width, batch_norm_kwargs))
         layers.append(activation_fn())
         last_dim = width
-    return MixedPrecisionSequential(*layers, autocast_dtype=autocast_dtype)
+    return MixedPrecisionSequential(*layers, autocast_dtype=autocast_dtype, float_output=False)
 
 
 class FeatureCritic(BaseModel):
@@ -214,10 +274,14 @@ class FeatureCritic(BaseModel):
 
         :param embedding: Observation features from ``embed``, shape ``(B, features_dim)``
         :param actions: Actions in ``[-1, 1]``, shape ``(B, action_dim)``
-        :return: Q-values ``(n_critics, B)`` and features ``(n_critics, B, latent_dim)``, float32
+        :return: Q-values ``(n_critics, B)``, float32, and features ``(n_critics, B, latent_dim)`` in the trunk's
+            dtype: bfloat16 under ``mixed_precision="bf16"`` (the regularisers' products run in bfloat16 there anyway)
         """
         phis = self.trunk(th.cat([embedding, actions], dim=1))
-        q_values = th.stack([head(phi).squeeze(-1) for head, phi in zip(self.heads, phis)])
+        # the heads as one batched product, in float32 (a loop over the members would stack their gradients back)
+        weight = th.stack([head.weight for head in self.heads])  # (n_critics, 1, latent_dim)
+        bias = th.stack([head.bias for head in self.heads]).unsqueeze(-1)  # (n_critics, 1, 1)
+        q_values = th.baddbmm(bias, phis.float(), weight.mT).squeeze(-1)
         return q_values, phis
 
     def features(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:

@@ -566,11 +566,11 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
                         # [Phi(s, a_u); Phi(s_n, a_n)] lie side by side in the joint forward pass: a view, no copy
                         ntk_loss = ntk_gram_penalty(phi_all[:, n_batch:])
                     else:
-                        ntk_loss = ntk_penalty(phi_next, phi_uniform, mode=self.ntk_mode)
+                        ntk_loss = ntk_penalty(phi_next.float(), phi_uniform.float(), mode=self.ntk_mode)
                 critic_loss = critic_loss + self.ntk_coef * ntk_loss
             if self.dr3_coef > 0:
                 assert phi_next is not None
-                dr3_loss = dr3_penalty(phi_data, phi_next)
+                dr3_loss = dr3_penalty(phi_data.float(), phi_next.float())
                 critic_loss = critic_loss + self.dr3_coef * dr3_loss
 
             self.critic.optimizer.zero_grad()
@@ -625,7 +625,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         if gradient_steps > 0:  # diagnostics of the last batch
             with th.no_grad():
                 self.logger.record("train/q_max", q_data.max().item())
-                self.logger.record("train/feature_dot_abs_mean", feature_dot_abs_mean(phi_data, phi_data).item())
+                self.logger.record("train/feature_dot_abs_mean", feature_dot_abs_mean(phi_data.float(), phi_data.float()).item())
 
     def _gram_autocast(self) -> Any:
         """Autocast of the NTK Gram products: bfloat16 with ``mixed_precision="bf16"`` (sums stay in float32)."""
