@@ -27,6 +27,7 @@ from stable_baselines3.common.logger import configure
 
 import sb3_simplified_q.envs  # noqa: F401 - registers the envs
 from sb3_simplified_q import SimplifiedQ
+from sb3_simplified_q.common.performance import keep_freed_memory
 from sb3_simplified_q.envs import ensure_demos
 
 ENV_ID = "VacuumGraspState-v0"
@@ -93,6 +94,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     th.set_num_threads(args.threads)
+    keep_freed_memory()  # (serial and async alike)
     demos = ensure_demos(f"demos/{ENV_ID}_50.hdf5", ENV_ID, {}, n=50, verbose=0)
     if args.width == "auto":
         per_update = {}

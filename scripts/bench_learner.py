@@ -10,7 +10,8 @@ Gradient updates per second of the learners, measured in one run so that the rat
 [c] the paper's block: 60 updates at batch 512, actor 64x64 tanh, twin 2048x2048 ReLU critics, frozen encoder + cache;
     end to end (E2E, an encoder each for actor and critic), timed over fewer updates and scaled to 60; a torch profile
     of the bf16 update, its CPU time by op group.
-[d] bf16 autocast vs float32 on the same blocks, fused vs default Adam on the paper block; the batched critic ensemble
+[d] bf16 autocast vs float32 on the same blocks, fused Adam (our default) vs torch's CPU default (a loop over the
+    parameters) on the paper block, glibc malloc's defaults vs ``keep_freed_memory``; the batched critic ensemble
     vs a loop over critics; the NTK gram penalty's one-product gradient vs autograd of its pair form; the latent
     cache's encoding of one frame in float32 and under bf16 autocast.
 
@@ -44,6 +45,7 @@ from sb3_simplified_q import SimplifiedQ
 from sb3_simplified_q.common.datasets import DemoDataset, Episode
 from sb3_simplified_q.common.extractors import ImageEncoder, image_policy_kwargs, save_encoder
 from sb3_simplified_q.common.latent_cache import LatentCacheReplayBuffer
+from sb3_simplified_q.common.performance import keep_freed_memory
 from sb3_simplified_q.common.regularizers import _off_diagonal_squared_sum, ntk_gram_penalty
 from sb3_simplified_q.simplified_q.policies import make_feature_trunk
 
@@ -234,9 +236,14 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--e2e-updates", type=int, default=3, help="updates timed in E2E mode (scaled to 60)")
     parser.add_argument("--skip", nargs="*", default=[], choices=["a", "b", "c", "d"])
+    parser.add_argument("--default-allocator", action="store_true", help="leave glibc malloc's defaults throughout")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
-    print(f"cpu: {cpu_features()}; {args.threads} threads; load average {os.getloadavg()[0]:.1f} at start")
+    allocator = not args.default_allocator and keep_freed_memory()
+    print(
+        f"cpu: {cpu_features()}; {args.threads} threads; load average {os.getloadavg()[0]:.1f} at start; "
+        f"malloc: {'keep_freed_memory' if allocator else 'glibc defaults'}"
+    )
     fp32_rate, bf16_rate = matmul_gflops(th.float32), matmul_gflops(th.bfloat16)
     print(f"matmul 1536x2048x2048: fp32 {fp32_rate:.0f} GFLOP/s, bf16 {bf16_rate:.0f} GFLOP/s ({bf16_rate / fp32_rate:.1f}x)")
     rep = args.repeats
@@ -312,21 +319,21 @@ def main() -> None:
         models = {
             "frozen-cache": frozen(batch),
             "frozen-cache-bf16": frozen(batch, mixed_precision="bf16"),
-            "frozen-cache-bf16-fused": frozen(batch, optimizer_kwargs=dict(fused=True), mixed_precision="bf16"),
+            "frozen-cache-bf16-unfused": frozen(batch, optimizer_kwargs=dict(foreach=False), mixed_precision="bf16"),
             "e2e": SimplifiedQ("MultiInputPolicy", image_env, policy_kwargs=image_policy_kwargs("e2e"), **e2e_kwargs),
             "e2e-bf16": SimplifiedQ(
                 "MultiInputPolicy", image_env, policy_kwargs=image_policy_kwargs("e2e", mixed_precision="bf16"), **e2e_kwargs
             ),
         }
         models = {name: prepared(model, 2000) for name, model in models.items()}
-        n_updates = {"frozen-cache": 60, "frozen-cache-bf16": 60, "frozen-cache-bf16-fused": 60}
+        n_updates = {"frozen-cache": 60, "frozen-cache-bf16": 60, "frozen-cache-bf16-unfused": 60}
         n_updates.update({"e2e": args.e2e_updates, "e2e-bf16": args.e2e_updates})
         times = seconds_per_update(models, n_updates, max(1, rep - 1))
         block = {name: 60 * t for name, t in times.items()}
         print(
             f"[c] paper block, 60 updates at batch {batch}, actor 64x64 tanh, twin critics 2048x2048 ReLU: "
             f"frozen + cache {block['frozen-cache']:.1f} s fp32, {block['frozen-cache-bf16']:.1f} s bf16 "
-            f"(target: 10 s on 1 thread, 6 s on 2), {block['frozen-cache-bf16-fused']:.1f} s bf16 with fused Adam; "
+            f"(target: 10 s on 1 thread, 6 s on 2), {block['frozen-cache-bf16-unfused']:.1f} s bf16 with the unfused Adam; "
             f"E2E {block['e2e']:.0f} s fp32, {block['e2e-bf16']:.0f} s bf16 (scaled from {args.e2e_updates} updates)"
         )
         work = 60 * paper_block_gflop()
@@ -339,8 +346,18 @@ def main() -> None:
         print(
             f"[d] bf16 vs fp32 on the paper block: frozen + cache {block['frozen-cache'] / block['frozen-cache-bf16']:.2f}x "
             f"faster, E2E {block['e2e'] / block['e2e-bf16']:.2f}x faster; "
-            f"fused vs default Adam (bf16): {block['frozen-cache-bf16'] / block['frozen-cache-bf16-fused']:.2f}x faster"
+            f"fused vs unfused Adam (bf16): {block['frozen-cache-bf16-unfused'] / block['frozen-cache-bf16']:.2f}x faster"
         )
+        if allocator:  # the same block under glibc's defaults, then with the freed memory kept again
+            bf16_block = {"frozen-cache-bf16": models["frozen-cache-bf16"]}
+            keep_freed_memory(enabled=False)
+            default = 60 * seconds_per_update(bf16_block, {"frozen-cache-bf16": 60}, max(1, rep - 1))["frozen-cache-bf16"]
+            keep_freed_memory()
+            kept = 60 * seconds_per_update(bf16_block, {"frozen-cache-bf16": 60}, max(1, rep - 1))["frozen-cache-bf16"]
+            print(
+                f"[d] glibc malloc on the bf16 paper block: its defaults {default:.1f} s, keep_freed_memory {kept:.1f} s "
+                f"({default / kept:.2f}x faster)"
+            )
         if "c" not in args.skip:
             shares = profile_shares(models["frozen-cache-bf16"], n_updates=5)
             print("[c] profile of the bf16 frozen + cache update (share of CPU time): " + ", ".join(shares))

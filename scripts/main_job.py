@@ -48,6 +48,7 @@ from sb3_simplified_q.common.callbacks import (
     resume_from,
 )
 from sb3_simplified_q.common.diagnostics import sample_state_actions
+from sb3_simplified_q.common.performance import keep_freed_memory
 from sb3_simplified_q.common.plotting import (
     diagnostic_figures,
     learning_curves_from_logs,
@@ -223,6 +224,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parse_args(argv)
     if args.threads > 0:
         th.set_num_threads(args.threads)
+    keep_freed_memory()  # (a faster training step on CPU: see its docstring)
     out = os.path.abspath(args.out)
     os.makedirs(out, exist_ok=True)
     start = time.time()

@@ -31,6 +31,7 @@ from sb3_simplified_q.common.callbacks import HeldOutEvalCallback
 from sb3_simplified_q.common.diagnostics import policy_diagnostics, sample_state_actions
 from sb3_simplified_q.common.extractors import image_policy_kwargs
 from sb3_simplified_q.common.latent_cache import LatentCacheReplayBuffer
+from sb3_simplified_q.common.performance import keep_freed_memory
 from sb3_simplified_q.envs import ensure_demos
 
 EVAL_SEED = 1_000_000
@@ -116,6 +117,7 @@ def build_model(args: argparse.Namespace, env: gym.Env, demos: str) -> Any:
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     th.set_num_threads(args.threads)
+    keep_freed_memory()
     env_kwargs = json.loads(args.env_kwargs)
     demos = ensure_demos(args.demos or f"demos/{args.env}_50.hdf5", args.env, env_kwargs, n=50, verbose=0)
     env = gym.make(args.env, **env_kwargs)

@@ -9,12 +9,13 @@ from sb3_simplified_q.simplified_q.policies import EnsembleLinear
 LOSSES = ("critic_loss", "td_loss", "cql_loss", "ntk_loss", "actor_loss", "q_mean")
 
 
-def model(mixed_precision, qf=None, **kwargs) -> SimplifiedQ:
+def model(mixed_precision, qf=None, policy_kwargs_override=None, **kwargs) -> SimplifiedQ:
+    policy_kwargs = dict(net_arch=dict(pi=[64, 64], qf=qf or [256, 256]), mixed_precision=mixed_precision)
     sq = SimplifiedQ(
         "MlpPolicy",
         "Pendulum-v1",
         batch_size=128,
-        policy_kwargs=dict(net_arch=dict(pi=[64, 64], qf=qf or [256, 256]), mixed_precision=mixed_precision),
+        policy_kwargs={**policy_kwargs, **(policy_kwargs_override or {})},
         seed=0,
         **kwargs,
     )
@@ -114,3 +115,48 @@ def test_cpu_bf16_ensemble_linear_matches_autocast(shared, in_features):
     th.testing.assert_close(found[3], g.bfloat16().float().sum(dim=1, keepdim=True), rtol=1e-2, atol=5e-2)
     members = (x.expand(2, -1, -1) if shared else x).bfloat16().float()
     th.testing.assert_close(found[2], members.mT @ g.bfloat16().float(), rtol=1e-2, atol=5e-2)
+
+
+def test_keep_freed_memory(monkeypatch):
+    import ctypes
+
+    from sb3_simplified_q.common import performance
+
+    assert performance.keep_freed_memory()  # glibc here
+    x = th.ones(3000, 3000)  # 36 MB: served from the heap now, not by mmap
+    assert float(x.sum()) == 9e6
+    assert performance.keep_freed_memory(enabled=False)
+    calls = []
+
+    class FakeLibc:
+        def mallopt(self, param, value):
+            calls.append((param, value))
+            return 1
+
+    monkeypatch.setattr(ctypes, "CDLL", lambda name: FakeLibc())
+    assert performance.keep_freed_memory(trim_threshold=12345)
+    assert calls == [(-4, 0), (-1, 12345)]  # M_MMAP_MAX = 0, M_TRIM_THRESHOLD
+    calls.clear()
+    assert performance.keep_freed_memory(enabled=False)
+    assert calls == [(-4, 65536), (-1, 128 * 1024)]
+
+    def missing(name):
+        raise OSError("no C library")
+
+    monkeypatch.setattr(ctypes, "CDLL", missing)
+    assert not performance.keep_freed_memory()
+
+
+def test_adam_is_fused_by_default_and_steps_as_the_default_one():
+    sq = model(None)
+    for optimizer in (sq.actor.optimizer, sq.critic.optimizer):
+        assert optimizer.defaults["fused"] is True
+    explicit = model(None, policy_kwargs_override=dict(optimizer_kwargs=dict(foreach=False)))
+    assert explicit.critic.optimizer.defaults["fused"] is None  # an explicit choice is kept
+    explicit.policy.load_state_dict(sq.policy.state_dict())
+    fill(sq)
+    explicit.replay_buffer = sq.replay_buffer
+    losses_of_one_step(sq)
+    losses_of_one_step(explicit)
+    for a, b in zip(sq.critic.parameters(), explicit.critic.parameters()):
+        th.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)

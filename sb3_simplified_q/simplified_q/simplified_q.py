@@ -625,7 +625,8 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         if gradient_steps > 0:  # diagnostics of the last batch
             with th.no_grad():
                 self.logger.record("train/q_max", q_data.max().item())
-                self.logger.record("train/feature_dot_abs_mean", feature_dot_abs_mean(phi_data.float(), phi_data.float()).item())
+                phi_float = phi_data.float()
+                self.logger.record("train/feature_dot_abs_mean", feature_dot_abs_mean(phi_float, phi_float).item())
 
     def _gram_autocast(self) -> Any:
         """Autocast of the NTK Gram products: bfloat16 with ``mixed_precision="bf16"`` (sums stay in float32)."""

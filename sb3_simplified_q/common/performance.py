@@ -1,0 +1,39 @@
+"""Process-wide settings that make CPU training faster; each is opt-in, called by the scripts, never on import."""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+
+#: glibc ``mallopt`` parameters
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_MAX = -4
+
+
+#: glibc's defaults of those parameters (its dynamic mmap threshold aside)
+_DEFAULT_MMAP_MAX = 65536
+_DEFAULT_TRIM_THRESHOLD = 128 * 1024
+
+
+def keep_freed_memory(enabled: bool = True, trim_threshold: int = 2**30) -> bool:
+    """
+    Make glibc's ``malloc`` keep freed memory for reuse instead of returning it to the system (as jemalloc or
+    tcmalloc would, which PyTorch recommends on CPU): no allocation is served by ``mmap`` and up to
+    ``trim_threshold`` bytes of free memory stay mapped.
+
+    By default each tensor of more than a few MiB is a fresh ``mmap``, so the training step page-faults every
+    activation and gradient of a wide critic anew; measured on the paper's update (twin 2048x2048 critics, batch
+    512, one thread), this makes the update about 8% faster. The resident memory then stays at its peak.
+
+    :param enabled: ``False`` puts glibc's defaults back (for a comparison in one process)
+    :param trim_threshold: Bytes of free memory at the top of the heap kept mapped
+    :return: Whether the settings were applied (``False`` where the C library is not glibc)
+    """
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError, TypeError):
+        return False
+    mmap_max, trim = (0, int(trim_threshold)) if enabled else (_DEFAULT_MMAP_MAX, _DEFAULT_TRIM_THRESHOLD)
+    return bool(mallopt(_M_MMAP_MAX, mmap_max)) and bool(mallopt(_M_TRIM_THRESHOLD, trim))
