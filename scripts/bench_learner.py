@@ -11,12 +11,14 @@ Gradient updates per second of the learners, measured in one run so that the rat
     end to end (E2E, an encoder each for actor and critic), timed over fewer updates and scaled to 60; a torch profile
     of the bf16 update, its CPU time by op group.
 [d] bf16 autocast vs float32 on the same blocks, fused Adam (our default) vs torch's CPU default (a loop over the
-    parameters) on the paper block, glibc malloc's defaults vs ``keep_freed_memory``; the batched critic ensemble
-    vs a loop over critics; the NTK gram penalty's one-product gradient vs autograd of its pair form; the latent
-    cache's encoding of one frame in float32 and under bf16 autocast.
+    parameters) on the paper block; the batched critic ensemble vs a loop over critics; the NTK gram penalty's
+    one-product gradient vs autograd of its pair form; the latent cache's encoding of one frame in float32 and under
+    bf16 autocast.
 
-Elsewhere only ``train()`` is timed (sampling included), on buffers filled with random data beforehand. FLOP counts
-are analytic (``paper_block_gflop``), not measured.
+The script calls ``keep_freed_memory`` first; ``--default-allocator`` leaves glibc malloc's defaults (run it both ways
+to compare: malloc's state cannot be reset within one process). Elsewhere only ``train()`` is timed (sampling
+included), on buffers filled with random data beforehand. FLOP counts are analytic (``paper_block_gflop``), not
+measured.
 
 Example::
 
@@ -348,16 +350,6 @@ def main() -> None:
             f"faster, E2E {block['e2e'] / block['e2e-bf16']:.2f}x faster; "
             f"fused vs unfused Adam (bf16): {block['frozen-cache-bf16-unfused'] / block['frozen-cache-bf16']:.2f}x faster"
         )
-        if allocator:  # the same block under glibc's defaults, then with the freed memory kept again
-            bf16_block = {"frozen-cache-bf16": models["frozen-cache-bf16"]}
-            keep_freed_memory(enabled=False)
-            default = 60 * seconds_per_update(bf16_block, {"frozen-cache-bf16": 60}, max(1, rep - 1))["frozen-cache-bf16"]
-            keep_freed_memory()
-            kept = 60 * seconds_per_update(bf16_block, {"frozen-cache-bf16": 60}, max(1, rep - 1))["frozen-cache-bf16"]
-            print(
-                f"[d] glibc malloc on the bf16 paper block: its defaults {default:.1f} s, keep_freed_memory {kept:.1f} s "
-                f"({default / kept:.2f}x faster)"
-            )
         if "c" not in args.skip:
             shares = profile_shares(models["frozen-cache-bf16"], n_updates=5)
             print("[c] profile of the bf16 frozen + cache update (share of CPU time): " + ", ".join(shares))

@@ -258,3 +258,28 @@ def test_encode_images_returns_float32_under_bf16_autocast():
         latents = extractor.encode_images("image", images)
     assert latents.dtype == np.float32 and latents.shape == (3, 8)
     np.testing.assert_allclose(latents, extractor.encode_images("image", images), rtol=0.05, atol=0.02)
+
+
+@pytest.mark.parametrize("mixed_precision", [None, "bf16"])
+def test_frozen_encoder_follows_mixed_precision(mixed_precision):
+    """A frozen encoder (and so the latent cache's encoding) runs under the policy's autocast; a trained one does not."""
+    policy_kwargs = image_policy_kwargs(
+        "random", actor_arch=(16,), critic_arch=(16, 16), mixed_precision=mixed_precision, **SMALL_ENCODER
+    )
+    model = SimplifiedQ("MultiInputPolicy", DictImageEnv(), policy_kwargs=policy_kwargs, seed=0)
+    extractor = model.policy.latent_encoder()
+    expected = th.bfloat16 if mixed_precision else None
+    assert extractor.autocast_dtype == model.actor.features_extractor.autocast_dtype == expected
+    images = np.random.default_rng(0).integers(0, 256, (4, 3, 64, 64), dtype=np.uint8)
+    latents = extractor.encode_images("image", images)
+    extractor.autocast_dtype = None
+    reference = extractor.encode_images("image", images)
+    assert latents.dtype == np.float32
+    if mixed_precision:  # bfloat16 arithmetic: close to float32, not equal
+        np.testing.assert_allclose(latents, reference, rtol=0.05, atol=0.02)
+        assert not np.array_equal(latents, reference)
+    else:
+        np.testing.assert_array_equal(latents, reference)
+    e2e = image_policy_kwargs("e2e", actor_arch=(16,), critic_arch=(16, 16), mixed_precision=mixed_precision, **SMALL_ENCODER)
+    trained = SimplifiedQ("MultiInputPolicy", DictImageEnv(), policy_kwargs=e2e, seed=0)
+    assert trained.critic.features_extractor.autocast_dtype is None

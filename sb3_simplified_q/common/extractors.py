@@ -217,6 +217,8 @@ class ImageDictExtractor(BaseFeaturesExtractor):
         if self.frozen:
             self.encoders.requires_grad_(False)
             self.encoders.eval()
+        #: Autocast dtype of a frozen encoder (the policy sets it from ``mixed_precision``); ``None``: float32
+        self.autocast_dtype: th.dtype | None = None
 
     @property
     def frozen(self) -> bool:
@@ -237,7 +239,10 @@ class ImageDictExtractor(BaseFeaturesExtractor):
     def _encode(self, key: str, images: th.Tensor) -> th.Tensor:
         images = images if self.channels_first[key] else images.permute(0, 3, 1, 2)
         with th.set_grad_enabled(th.is_grad_enabled() and not self.frozen):
-            return self.encoders[key](images.float() / 255.0)
+            if self.autocast_dtype is None or not self.frozen:
+                return self.encoders[key](images.float() / 255.0)
+            with th.autocast(images.device.type, dtype=self.autocast_dtype):
+                return self.encoders[key](images.float() / 255.0).float()
 
     def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:
         parts = []

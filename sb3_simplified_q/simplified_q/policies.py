@@ -366,9 +366,10 @@ class SimplifiedQPolicy(SACPolicy):
     :param critic_norm: Normalisation in the critic's hidden layers: ``None``, ``"layer"`` or ``"batch"``
     :param critic_activation_fn: Activation of the critic's hidden layers (default: ``activation_fn``)
     :param batch_norm_kwargs: Keyword arguments of ``BatchRenorm1d`` (``critic_norm="batch"``)
-    :param mixed_precision: ``"bf16"`` runs the MLPs of the actor and of the critics under bfloat16 autocast (AMX on
-        recent Intel CPUs, tensor cores on GPUs); parameters, optimiser state, features extractors, Q-value heads and
-        losses stay float32. ``None`` (default): float32 throughout.
+    :param mixed_precision: ``"bf16"`` runs the MLPs of the actor and of the critics, and a frozen image encoder (so
+        also the latent cache's encoding), under bfloat16 autocast (AMX on recent Intel CPUs, tensor cores on GPUs);
+        parameters, optimiser state, trained features extractors, Q-value heads and losses stay float32; the critic's
+        penultimate features are bfloat16. ``None`` (default): float32 throughout.
 
     With ``ImageDictExtractor`` (the paper's image encoder) the extractor scales the images itself (SB3's
     ``normalize_images`` is turned off), and an end-to-end (``"e2e"``) encoder cannot be shared: the actor and the critic
@@ -445,6 +446,9 @@ class SimplifiedQPolicy(SACPolicy):
         super()._build(lr_schedule)
         if not self.use_target_network:
             self.critic_target = None
+        for module in self.modules():  # frozen image encoders (and so the latent cache's encoding) follow mixed_precision
+            if isinstance(module, ImageDictExtractor) and module.frozen:
+                module.autocast_dtype = MIXED_PRECISION[self.mixed_precision]
 
     def make_actor(self, features_extractor: BaseFeaturesExtractor | None = None) -> Actor:
         actor = super().make_actor(features_extractor)
