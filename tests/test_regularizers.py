@@ -1,5 +1,6 @@
 import math
 
+import numpy as np
 import pytest
 import torch as th
 
@@ -290,3 +291,17 @@ def test_ntk_gram_gradient_under_bf16_autocast_is_the_bf16_products_in_float32()
     # not the gradient with the diagonal left in
     full = 4 * ((zb @ zb.transpose(-1, -2)) @ zb).double() / 24**2
     assert not th.allclose(grad.double(), full, rtol=1e-2)
+
+
+@pytest.mark.parametrize("shape", [(3, 5, 9), (3, 9, 5)])  # the n x n and the d x d form
+def test_symmetric_off_diagonal_sum_per_leading_index(shape):
+    """The autograd function of the gram penalty gives one sum per critic, each the brute-force sum of its critic."""
+    from sb3_simplified_q.common.regularizers import _SymmetricOffDiagonalSquaredSum
+
+    z = th.randn(*shape, dtype=th.float64)
+    found = _SymmetricOffDiagonalSquaredSum.apply(z)
+    expected = [
+        sum(float(z[c, i] @ z[c, j]) ** 2 for i in range(shape[1]) for j in range(shape[1]) if i != j) for c in range(shape[0])
+    ]
+    assert found.shape == (shape[0],)
+    np.testing.assert_allclose(found.numpy(), expected, rtol=1e-10)

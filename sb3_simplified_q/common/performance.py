@@ -22,8 +22,9 @@ def keep_freed_memory(enabled: bool = True, trim_threshold: int = 2**30) -> bool
     ``trim_threshold`` bytes of free memory stay mapped.
 
     By default each tensor of more than a few MiB is a fresh ``mmap``, so the training step page-faults every
-    activation and gradient of a wide critic anew; measured on the paper's update (twin 2048x2048 critics, batch
-    512, one thread), this makes the update about 8% faster. The resident memory then stays at its peak.
+    activation and gradient of a wide critic anew. Measured on the paper's block of 60 updates (twin 2048x2048
+    critics, batch 512, bf16, one thread; ``scripts/bench_learner.py``, separate runs): 13.8 s with glibc's defaults,
+    12.6 s with this. The resident memory then stays at its peak.
 
     :param enabled: ``False`` puts glibc's defaults back (for a comparison in one process)
     :param trim_threshold: Bytes of free memory at the top of the heap kept mapped
