@@ -160,3 +160,24 @@ def test_adam_is_fused_by_default_and_steps_as_the_default_one():
     losses_of_one_step(explicit)
     for a, b in zip(sq.critic.parameters(), explicit.critic.parameters()):
         th.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("qf", [[1100, 1100], [256, 256]])  # with and without the padded weight gradient
+def test_bf16_update_moves_the_critic_as_fp32(qf):
+    """One update in bf16 and in fp32 from the same parameters and batch: Adam's first step is lr * sign(gradient), so
+    the signs of the parameter changes compare the gradients of the whole update (CQL + NTK + TD). Measured: at least
+    99.2% agree per tensor; a wrong gradient would agree on about half."""
+    kwargs = dict(cql_alpha=1.0, ntk_coef=0.2)
+    fp32, bf16 = model(None, qf=qf, **kwargs), model("bf16", qf=qf, **kwargs)
+    bf16.policy.load_state_dict(fp32.policy.state_dict())
+    fill(fp32)
+    bf16.replay_buffer = fp32.replay_buffer
+    before = {key: value.clone() for key, value in fp32.critic.state_dict().items()}
+    losses_of_one_step(fp32)
+    losses_of_one_step(bf16)
+    after_fp32, after_bf16 = fp32.critic.state_dict(), bf16.critic.state_dict()
+    for key, start in before.items():
+        moved_fp32, moved_bf16 = after_fp32[key] - start, after_bf16[key] - start
+        assert moved_fp32.abs().max() > 0, key
+        agreement = (th.sign(moved_fp32) == th.sign(moved_bf16)).float().mean().item()
+        assert agreement >= 0.98, (key, agreement)
