@@ -26,7 +26,8 @@ def keep_freed_memory(enabled: bool = True, trim_threshold: int = 2**30) -> bool
     critics, batch 512, bf16, one thread; ``scripts/bench_learner.py``, separate runs): 13.8 s with glibc's defaults,
     12.6 s with this. The resident memory then stays at its peak.
 
-    :param enabled: ``False`` puts glibc's defaults back (for a comparison in one process)
+    :param enabled: ``False`` puts glibc's default parameters back (the memory kept so far stays with the process, so
+        this does not reproduce a run under the defaults: compare separate runs)
     :param trim_threshold: Bytes of free memory at the top of the heap kept mapped
     :return: Whether the settings were applied (``False`` where the C library is not glibc)
     """
