@@ -181,3 +181,71 @@ def test_bf16_update_moves_the_critic_as_fp32(qf):
         assert moved_fp32.abs().max() > 0, key
         agreement = (th.sign(moved_fp32) == th.sign(moved_bf16)).float().mean().item()
         assert agreement >= 0.98, (key, agreement)
+
+
+def test_cached_weight_casts_scope():
+    from sb3_simplified_q.simplified_q.policies import cached_weight_casts
+
+    th.manual_seed(0)
+    layer = EnsembleLinear(2, 6, 5)
+    optimizer = th.optim.Adam(layer.parameters(), lr=0.1, fused=True)
+    x = th.randn(4, 6)
+
+    def forward() -> th.Tensor:
+        with th.autocast("cpu", dtype=th.bfloat16):
+            return layer(x)
+
+    outside = forward()
+    with cached_weight_casts(layer) as invalidate:
+        inside = forward()
+        cast = layer._weight_cast[1]
+        assert th.equal(inside, outside)
+        forward()
+        assert layer._weight_cast[1] is cast  # reused
+        forward().float().sum().backward()
+        optimizer.step()  # fused: the version counter does not move, so the scope must be told
+        assert layer._weight_cast[1] is cast
+        invalidate()
+        stepped = forward()
+        assert layer._weight_cast[1] is not cast
+        layer.load_state_dict({key: value * 2 for key, value in layer.state_dict().items()})  # seen without being told
+        loaded = forward()
+    assert not layer._cache_casts and layer._weight_cast is None
+    assert th.equal(loaded, forward())
+    assert not th.equal(stepped, outside) and not th.equal(loaded, stepped)
+
+
+@pytest.mark.parametrize("scope", ["no cache", "never invalidated"])
+def test_train_with_cached_casts_equals_train_without(monkeypatch, scope):
+    """Three bf16 updates with the casts cached give the same parameters, bit for bit, as with a cast per forward pass;
+    a scope that never invalidates gives others (the test sees stale casts)."""
+    import contextlib
+
+    from sb3_simplified_q.simplified_q import simplified_q as module
+    from sb3_simplified_q.simplified_q.policies import cached_weight_casts
+
+    def params_after(sq: SimplifiedQ) -> list[th.Tensor]:
+        th.manual_seed(1)
+        np.random.seed(1)
+        sq.train(gradient_steps=3, batch_size=sq.batch_size)
+        return [p.detach().clone() for p in sq.critic.parameters()]
+
+    reference = model("bf16", cql_alpha=1.0, ntk_coef=0.2)
+    other = model("bf16", cql_alpha=1.0, ntk_coef=0.2)
+    other.policy.load_state_dict(reference.policy.state_dict())
+    fill(reference)
+    other.replay_buffer = reference.replay_buffer
+    cached = params_after(reference)
+
+    @contextlib.contextmanager
+    def variant(critic):
+        if scope == "no cache":
+            yield lambda: None
+        else:
+            with cached_weight_casts(critic):
+                yield lambda: None
+
+    monkeypatch.setattr(module, "cached_weight_casts", variant)
+    found = params_after(other)
+    same = all(th.equal(a, b) for a, b in zip(cached, found))
+    assert same if scope == "no cache" else not same

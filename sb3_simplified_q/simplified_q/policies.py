@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import torch as th
@@ -70,6 +72,18 @@ class EnsembleLinear(nn.Module):
         bound = 1.0 / math.sqrt(in_features)
         self.weight = nn.Parameter(th.empty(n_members, in_features, out_features).uniform_(-bound, bound))
         self.bias = nn.Parameter(th.empty(n_members, 1, out_features).uniform_(-bound, bound))
+        #: Inside ``cached_weight_casts``: the bfloat16 weight of the CPU path, keyed on the weight's version and storage
+        self._weight_cast: tuple[tuple[int, int], th.Tensor] | None = None
+        self._cache_casts = False
+
+    def _bf16_weight(self) -> th.Tensor:
+        """The weight in bfloat16: cast anew, or inside ``cached_weight_casts`` once until the scope invalidates it."""
+        if not self._cache_casts:
+            return self.weight.detach().to(th.bfloat16)
+        key = (self.weight._version, self.weight.data_ptr())
+        if self._weight_cast is None or self._weight_cast[0] != key:
+            self._weight_cast = (key, self.weight.detach().to(th.bfloat16))
+        return self._weight_cast[1]
 
     def forward(self, x: th.Tensor) -> th.Tensor:
         """
@@ -77,7 +91,7 @@ class EnsembleLinear(nn.Module):
         :return: ``(n_members, B, out_features)``
         """
         if x.device.type == "cpu" and th.is_autocast_enabled("cpu") and th.get_autocast_dtype("cpu") == th.bfloat16:
-            return _CpuBf16EnsembleLinear.apply(x, self.weight, self.bias)
+            return _CpuBf16EnsembleLinear.apply(x, self.weight, self.bias, self._bf16_weight())
         if x.dim() == 2:
             x = x.expand(self.weight.shape[0], -1, -1)
         return th.baddbmm(self.bias, x, self.weight)
@@ -102,6 +116,34 @@ def _with_ones(x: th.Tensor) -> th.Tensor:
     return buffer[..., : dim + 1]
 
 
+@contextmanager
+def cached_weight_casts(module: nn.Module) -> Iterator[Callable[[], None]]:
+    """
+    Within the scope, the ``EnsembleLinear`` layers of ``module`` cast their weight to bfloat16 (CPU bf16 path) once and
+    reuse it until the function the scope yields is called, which the caller must do after every change of the
+    weights that bypasses their version counter (fused Adam's step does: it leaves ``_version`` as it was; an
+    in-place change through ``.data`` does too). ``load_state_dict`` and new storage are detected. On exit the casts
+    are dropped.
+
+    :param module: The module whose layers cache (the trained critic, not a polyak-averaged target)
+    :return: The function that invalidates the casts
+    """
+    layers = [layer for layer in module.modules() if isinstance(layer, EnsembleLinear)]
+
+    def invalidate() -> None:
+        for layer in layers:
+            layer._weight_cast = None
+
+    for layer in layers:
+        layer._cache_casts = True
+    try:
+        yield invalidate
+    finally:
+        for layer in layers:
+            layer._cache_casts = False
+        invalidate()
+
+
 class _CpuBf16EnsembleLinear(th.autograd.Function):
     """
     ``EnsembleLinear`` under CPU bfloat16 autocast, with autocast's arithmetic (bfloat16 products, float32
@@ -110,10 +152,10 @@ class _CpuBf16EnsembleLinear(th.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx: Any, x: th.Tensor, weight: th.Tensor, bias: th.Tensor) -> th.Tensor:
+    def forward(ctx: Any, x: th.Tensor, weight: th.Tensor, bias: th.Tensor, weight_bf16: th.Tensor) -> th.Tensor:
+        """``weight_bf16``: ``weight`` cast to bfloat16 (``EnsembleLinear._bf16_weight``)."""
         n_members = weight.shape[0]
         compute = x.to(th.bfloat16)
-        weight_bf16 = weight.to(th.bfloat16)
         members = compute.expand(n_members, -1, -1) if compute.dim() == 2 else compute
         ctx.save_for_backward(compute, weight_bf16)
         ctx.x_dtype = x.dtype
@@ -135,7 +177,7 @@ class _CpuBf16EnsembleLinear(th.autograd.Function):
             # (each cast to a contiguous float32 tensor: the parameter's .grad takes it without another copy)
             grad_weight = product[:, :-1].float() if ctx.needs_input_grad[1] else None
             grad_bias = product[:, -1:].float() if ctx.needs_input_grad[2] else None
-        return grad_x, grad_weight, grad_bias
+        return grad_x, grad_weight, grad_bias, None
 
 
 class _EnsembleHeads(th.autograd.Function):

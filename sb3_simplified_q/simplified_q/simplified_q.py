@@ -40,6 +40,7 @@ from sb3_simplified_q.simplified_q.policies import (
     MlpPolicy,
     MultiInputPolicy,
     SimplifiedQPolicy,
+    cached_weight_casts,
 )
 
 SelfSimplifiedQ = TypeVar("SelfSimplifiedQ", bound="SimplifiedQ")
@@ -492,132 +493,135 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         stats: dict[str, list[th.Tensor]] = {}
         zero = th.zeros((), device=self.device)  # the value of a term that is off
 
-        for _ in range(gradient_steps):
-            data = self._sample(batch_size, offline)
-            n_batch = data.actions.shape[0]
-            discounts = data.discounts if data.discounts is not None else self.gamma
-            if self.use_sde:
-                self.actor.reset_noise()
+        # the critic's bf16 weights (CPU path) are cast once per optimiser step, not once per forward pass
+        with cached_weight_casts(self.critic) as invalidate_casts:
+            for _ in range(gradient_steps):
+                data = self._sample(batch_size, offline)
+                n_batch = data.actions.shape[0]
+                discounts = data.discounts if data.discounts is not None else self.gamma
+                if self.use_sde:
+                    self.actor.reset_noise()
 
-            # Entropy coefficient (SAC's automatic tuning)
-            actions_pi, log_prob = self.actor.action_log_prob(data.observations)
-            log_prob = log_prob.reshape(-1, 1)
-            ent_coef, ent_coef_loss = self._entropy_coefficient(log_prob)
-            if ent_coef_loss is not None:
-                assert self.ent_coef_optimizer is not None
-                self.ent_coef_optimizer.zero_grad()
-                ent_coef_loss.backward()
-                self.ent_coef_optimizer.step()
+                # Entropy coefficient (SAC's automatic tuning)
+                actions_pi, log_prob = self.actor.action_log_prob(data.observations)
+                log_prob = log_prob.reshape(-1, 1)
+                ent_coef, ent_coef_loss = self._entropy_coefficient(log_prob)
+                if ent_coef_loss is not None:
+                    assert self.ent_coef_optimizer is not None
+                    self.ent_coef_optimizer.zero_grad()
+                    ent_coef_loss.backward()
+                    self.ent_coef_optimizer.step()
 
-            with th.no_grad():
-                next_actions, next_log_prob = self.actor.action_log_prob(data.next_observations)
-                next_log_prob = next_log_prob.reshape(-1, 1)
-
-            # One critic forward over [(s, a); (s, a') x K'; (s_n, a_n)], observation features computed once;
-            # the proposals a' are K uniform actions (and K of pi(s) and K of pi(s_n) for the released CQL form)
-            proposed_actions = th.rand(self.cql_n_actions, n_batch, action_dim, device=self.device) * 2 - 1
-            log_density: float | th.Tensor = uniform_log_density(action_dim)
-            if policy_proposals:
                 with th.no_grad():
-                    policy_actions, policy_log_prob = self._sample_policy(data.observations, data.next_observations)
-                proposed_actions = th.cat([proposed_actions, policy_actions])
-                log_density = th.cat([th.full_like(policy_log_prob[: self.cql_n_actions], log_density), policy_log_prob])
-            embedding = self.critic.embed(data.observations)
-            pieces = [(embedding, data.actions)]
-            if needs_uniform:
-                pieces += [(embedding, proposed_actions[k]) for k in range(n_proposed)]
-            if needs_next_features:
-                pieces.append((self.critic.embed(data.next_observations), next_actions))
-            q_all, phi_all = self.critic.q_and_features(th.cat([p[0] for p in pieces]), th.cat([p[1] for p in pieces]))
-            q_chunks, phi_chunks = q_all.split(n_batch, dim=1), phi_all.split(n_batch, dim=1)
-            q_data, phi_data = q_chunks[0], phi_chunks[0]
-            q_proposed = th.stack(q_chunks[1 : 1 + n_proposed], dim=1) if needs_uniform else None
-            phi_uniform = phi_chunks[1] if needs_uniform else None
-            phi_next = phi_chunks[-1] if needs_next_features else None
+                    next_actions, next_log_prob = self.actor.action_log_prob(data.next_observations)
+                    next_log_prob = next_log_prob.reshape(-1, 1)
 
-            # N-step target from the online critic (semi-gradient) or from the target critic
-            with th.no_grad():
-                if joint_forward:
-                    next_q = q_chunks[-1]
-                else:
-                    assert self.critic_target is not None
-                    target_embedding = self.critic_target.embed(data.next_observations)
-                    next_q = self.critic_target.q_and_features(target_embedding, next_actions)[0]
-                next_q = next_q.min(dim=0).values.unsqueeze(-1).detach()
-                if not self.deterministic_backup:
-                    next_q = next_q - ent_coef * next_log_prob
-                target_q = data.rewards + (1 - data.dones) * discounts * next_q
+                # One critic forward over [(s, a); (s, a') x K'; (s_n, a_n)], observation features computed once;
+                # the proposals a' are K uniform actions (and K of pi(s) and K of pi(s_n) for the released CQL form)
+                proposed_actions = th.rand(self.cql_n_actions, n_batch, action_dim, device=self.device) * 2 - 1
+                log_density: float | th.Tensor = uniform_log_density(action_dim)
+                if policy_proposals:
+                    with th.no_grad():
+                        policy_actions, policy_log_prob = self._sample_policy(data.observations, data.next_observations)
+                    proposed_actions = th.cat([proposed_actions, policy_actions])
+                    log_density = th.cat([th.full_like(policy_log_prob[: self.cql_n_actions], log_density), policy_log_prob])
+                embedding = self.critic.embed(data.observations)
+                pieces = [(embedding, data.actions)]
+                if needs_uniform:
+                    pieces += [(embedding, proposed_actions[k]) for k in range(n_proposed)]
+                if needs_next_features:
+                    pieces.append((self.critic.embed(data.next_observations), next_actions))
+                q_all, phi_all = self.critic.q_and_features(th.cat([p[0] for p in pieces]), th.cat([p[1] for p in pieces]))
+                q_chunks, phi_chunks = q_all.split(n_batch, dim=1), phi_all.split(n_batch, dim=1)
+                q_data, phi_data = q_chunks[0], phi_chunks[0]
+                q_proposed = th.stack(q_chunks[1 : 1 + n_proposed], dim=1) if needs_uniform else None
+                phi_uniform = phi_chunks[1] if needs_uniform else None
+                phi_next = phi_chunks[-1] if needs_next_features else None
 
-            td_loss = 0.5 * ((q_data.unsqueeze(-1) - target_q.unsqueeze(0)) ** 2).mean(dim=(1, 2)).sum()
-            critic_loss = td_loss
-            cql_loss = ntk_loss = dr3_loss = zero
-            cql_weight = zero + 1.0
-            if self.cql_alpha > 0:
-                assert q_proposed is not None
-                cql_loss = cql_penalty(q_proposed, proposed_actions, q_data, data.actions, self.cql_mode, log_density)
-                if self.cql_weight_optimizer is not None:
-                    cql_weight = self._update_cql_weight(cql_loss.detach() / q_data.shape[0])
-                critic_loss = critic_loss + cql_weight * self.cql_alpha * cql_loss
-            if self.ntk_coef > 0:
-                assert phi_next is not None
-                assert phi_uniform is not None
-                with self._gram_autocast():
-                    if self.ntk_mode == "gram" and n_proposed == 1:
-                        # [Phi(s, a_u); Phi(s_n, a_n)] lie side by side in the joint forward pass: a view, no copy
-                        ntk_loss = ntk_gram_penalty(phi_all[:, n_batch:])
+                # N-step target from the online critic (semi-gradient) or from the target critic
+                with th.no_grad():
+                    if joint_forward:
+                        next_q = q_chunks[-1]
                     else:
-                        ntk_loss = ntk_penalty(phi_next.float(), phi_uniform.float(), mode=self.ntk_mode)
-                critic_loss = critic_loss + self.ntk_coef * ntk_loss
-            if self.dr3_coef > 0:
-                assert phi_next is not None
-                dr3_loss = dr3_penalty(phi_data.float(), phi_next.float())
-                critic_loss = critic_loss + self.dr3_coef * dr3_loss
+                        assert self.critic_target is not None
+                        target_embedding = self.critic_target.embed(data.next_observations)
+                        next_q = self.critic_target.q_and_features(target_embedding, next_actions)[0]
+                    next_q = next_q.min(dim=0).values.unsqueeze(-1).detach()
+                    if not self.deterministic_backup:
+                        next_q = next_q - ent_coef * next_log_prob
+                    target_q = data.rewards + (1 - data.dones) * discounts * next_q
 
-            self.critic.optimizer.zero_grad()
-            critic_loss.backward()
-            self.critic.optimizer.step()
+                td_loss = 0.5 * ((q_data.unsqueeze(-1) - target_q.unsqueeze(0)) ** 2).mean(dim=(1, 2)).sum()
+                critic_loss = td_loss
+                cql_loss = ntk_loss = dr3_loss = zero
+                cql_weight = zero + 1.0
+                if self.cql_alpha > 0:
+                    assert q_proposed is not None
+                    cql_loss = cql_penalty(q_proposed, proposed_actions, q_data, data.actions, self.cql_mode, log_density)
+                    if self.cql_weight_optimizer is not None:
+                        cql_weight = self._update_cql_weight(cql_loss.detach() / q_data.shape[0])
+                    critic_loss = critic_loss + cql_weight * self.cql_alpha * cql_loss
+                if self.ntk_coef > 0:
+                    assert phi_next is not None
+                    assert phi_uniform is not None
+                    with self._gram_autocast():
+                        if self.ntk_mode == "gram" and n_proposed == 1:
+                            # [Phi(s, a_u); Phi(s_n, a_n)] lie side by side in the joint forward pass: a view, no copy
+                            ntk_loss = ntk_gram_penalty(phi_all[:, n_batch:])
+                        else:
+                            ntk_loss = ntk_penalty(phi_next.float(), phi_uniform.float(), mode=self.ntk_mode)
+                    critic_loss = critic_loss + self.ntk_coef * ntk_loss
+                if self.dr3_coef > 0:
+                    assert phi_next is not None
+                    dr3_loss = dr3_penalty(phi_data.float(), phi_next.float())
+                    critic_loss = critic_loss + self.dr3_coef * dr3_loss
 
-            # Actor: batch-normalised critics are evaluated with their running statistics, as in CrossQ;
-            # the critic's weights are frozen so that the backward pass computes no gradient it would throw away
-            if self._critic_has_modes:
-                self.critic.set_training_mode(False)
-            with _requires_grad(self._critic_head_parameters, False):
-                q_pi = self.critic.q_and_features(embedding.detach(), actions_pi)[0].min(dim=0).values.unsqueeze(-1)
-                actor_loss = (ent_coef * log_prob - q_pi).mean()
+                self.critic.optimizer.zero_grad()
+                critic_loss.backward()
+                self.critic.optimizer.step()
+                invalidate_casts()  # (fused Adam leaves the weights' version counter as it was)
+
+                # Actor: batch-normalised critics are evaluated with their running statistics, as in CrossQ;
+                # the critic's weights are frozen so that the backward pass computes no gradient it would throw away
+                if self._critic_has_modes:
+                    self.critic.set_training_mode(False)
+                with _requires_grad(self._critic_head_parameters, False):
+                    q_pi = self.critic.q_and_features(embedding.detach(), actions_pi)[0].min(dim=0).values.unsqueeze(-1)
+                    actor_loss = (ent_coef * log_prob - q_pi).mean()
+                    if self.actor_bc_coef > 0:
+                        n_demo = self.replay_buffer.last_demo_count  # type: ignore[attr-defined]
+                        bc_loss = ((self.actor(data.observations, deterministic=True) - data.actions) ** 2)[:n_demo]
+                        bc_loss = bc_loss.sum(dim=-1).mean() if n_demo > 0 else zero
+                        actor_loss = actor_loss + self.actor_bc_coef * q_pi.abs().mean().detach() * bc_loss
+                    self.actor.optimizer.zero_grad()
+                    actor_loss.backward()
+                if self._critic_has_modes:
+                    self.critic.set_training_mode(True)
+                self.actor.optimizer.step()
+
+                if self.critic_target is not None and self._n_updates % self.target_update_interval == 0:
+                    polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+                    polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
+                self._n_updates += 1
+
+                step_stats = {
+                    "critic_loss": critic_loss,
+                    "td_loss": td_loss,
+                    "cql_loss": cql_loss,
+                    "ntk_loss": ntk_loss,
+                    "dr3_loss": dr3_loss,
+                    "actor_loss": actor_loss,
+                    "ent_coef": ent_coef,
+                    "q_mean": q_data.mean(),
+                }
+                if self.cql_weight_optimizer is not None:
+                    step_stats["cql_weight"] = cql_weight
                 if self.actor_bc_coef > 0:
-                    n_demo = self.replay_buffer.last_demo_count  # type: ignore[attr-defined]
-                    bc_loss = ((self.actor(data.observations, deterministic=True) - data.actions) ** 2)[:n_demo]
-                    bc_loss = bc_loss.sum(dim=-1).mean() if n_demo > 0 else zero
-                    actor_loss = actor_loss + self.actor_bc_coef * q_pi.abs().mean().detach() * bc_loss
-                self.actor.optimizer.zero_grad()
-                actor_loss.backward()
-            if self._critic_has_modes:
-                self.critic.set_training_mode(True)
-            self.actor.optimizer.step()
-
-            if self.critic_target is not None and self._n_updates % self.target_update_interval == 0:
-                polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
-                polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
-            self._n_updates += 1
-
-            step_stats = {
-                "critic_loss": critic_loss,
-                "td_loss": td_loss,
-                "cql_loss": cql_loss,
-                "ntk_loss": ntk_loss,
-                "dr3_loss": dr3_loss,
-                "actor_loss": actor_loss,
-                "ent_coef": ent_coef,
-                "q_mean": q_data.mean(),
-            }
-            if self.cql_weight_optimizer is not None:
-                step_stats["cql_weight"] = cql_weight
-            if self.actor_bc_coef > 0:
-                step_stats["actor_bc_loss"] = bc_loss
-            if ent_coef_loss is not None:
-                step_stats["ent_coef_loss"] = ent_coef_loss
-            for key, value in step_stats.items():
-                stats.setdefault(key, []).append(value.detach().reshape(()))
+                    step_stats["actor_bc_loss"] = bc_loss
+                if ent_coef_loss is not None:
+                    step_stats["ent_coef_loss"] = ent_coef_loss
+                for key, value in step_stats.items():
+                    stats.setdefault(key, []).append(value.detach().reshape(()))
 
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         for key, values in stats.items():  # one device sync per statistic
