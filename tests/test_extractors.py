@@ -283,3 +283,41 @@ def test_frozen_encoder_follows_mixed_precision(mixed_precision):
     e2e = image_policy_kwargs("e2e", actor_arch=(16,), critic_arch=(16, 16), mixed_precision=mixed_precision, **SMALL_ENCODER)
     trained = SimplifiedQ("MultiInputPolicy", DictImageEnv(), policy_kwargs=e2e, seed=0)
     assert trained.critic.features_extractor.autocast_dtype is None
+
+
+def test_encoder_runs_channels_last_with_the_values_of_the_standard_layout():
+    """The convolutions keep their weights channels-last (oneDNN's fast layout); outputs and state dict are unchanged."""
+    th.manual_seed(0)
+    encoder = ImageEncoder((3, 64, 64), **SMALL_ENCODER)
+    assert encoder.cnn[0].weight.is_contiguous(memory_format=th.channels_last)
+    standard = ImageEncoder((3, 64, 64), **SMALL_ENCODER).to(memory_format=th.contiguous_format)
+    standard.load_state_dict(encoder.state_dict())
+    assert standard.cnn[0].weight.is_contiguous() and not standard.cnn[0].weight.is_contiguous(memory_format=th.channels_last)
+    images = th.rand(4, 3, 64, 64)
+    with th.no_grad():
+        reference = standard.mlp(standard.cnn(images))  # the standard layout end to end
+        th.testing.assert_close(encoder(images), reference, rtol=1e-5, atol=1e-6)
+        th.testing.assert_close(encoder(images.contiguous(memory_format=th.channels_last)), reference, rtol=1e-5, atol=1e-6)
+
+
+def test_low_precision_encoder_is_autocast_without_weight_casts():
+    """The bf16 copy of a frozen encoder gives autocast's latents bit for bit and follows changes of the weights."""
+    extractor = ImageDictExtractor(SPACE, encoder_mode="random", **SMALL_ENCODER)
+    with pytest.raises(ValueError, match="low-precision"):
+        extractor.low_precision_encoder("image")
+    extractor.autocast_dtype = th.bfloat16
+    images = th.as_tensor(np.random.default_rng(0).integers(0, 256, (5, 3, 64, 64), dtype=np.uint8))
+    low = extractor.low_precision_encoder("image")
+    assert all(p.dtype == th.bfloat16 for p in low.parameters())
+    assert all(p.dtype == th.float32 for p in extractor.parameters())  # the extractor's own weights stay float32
+    assert set(extractor.state_dict()) == set(ImageDictExtractor(SPACE, encoder_mode="random", **SMALL_ENCODER).state_dict())
+    with th.no_grad(), th.autocast("cpu", dtype=th.bfloat16):
+        expected = extractor.encoders["image"](images.float() / 255.0).float()
+    th.testing.assert_close(extractor._encode("image", images), expected, rtol=0, atol=0)
+    assert extractor.low_precision_encoder("image") is low  # cached while the weights stay as they are
+    other = ImageDictExtractor(SPACE, encoder_mode="random", encoder_seed=1, **SMALL_ENCODER)
+    extractor.load_state_dict(other.state_dict())  # e.g. SB3's load(): the copy follows the new weights
+    with th.no_grad(), th.autocast("cpu", dtype=th.bfloat16):
+        expected = extractor.encoders["image"](images.float() / 255.0).float()
+    assert extractor.low_precision_encoder("image") is not low
+    th.testing.assert_close(extractor._encode("image", images), expected, rtol=0, atol=0)
