@@ -60,46 +60,81 @@ def ntk_gram_penalty(z: th.Tensor) -> th.Tensor:
     return (_SymmetricOffDiagonalSquaredSum.apply(z) / n_rows**2).sum()
 
 
+def off_diagonal_gram_sums(z: th.Tensor) -> tuple[th.Tensor, tuple[th.Tensor, ...]]:
+    """
+    ``sum_{i != j} (z_i^T z_j)**2`` per leading index, with what ``add_off_diagonal_gram_gradient`` needs. Computed in
+    the space that is smaller: ``G = z z^T`` (``n x n``) with its diagonal zeroed, or ``M = z^T z`` (``d x d``). The
+    products run in ``z``'s dtype or the one autocast gives them (bfloat16 under ``mixed_precision="bf16"``), the
+    sums in at least float32. No autograd: ``ntk_gram_penalty`` and the critic's heads wrap it.
+
+    :param z: Features of shape ``(..., n, d)``
+    :return: The sums ``(...)`` and the saved tensors
+    """
+    n_rows, dim = z.shape[-2], z.shape[-1]
+    wide = th.promote_types(z.dtype, th.float32)  # the sums' dtype: at least float32
+    # (a strided view, as the training step passes, makes the CPU products copy it again, transposed, each time)
+    z = z.contiguous()
+    if dim >= n_rows:
+        gram = z @ z.transpose(-1, -2)  # (..., n, n)
+        gram.diagonal(dim1=-2, dim2=-1).zero_()  # the off-diagonal entries alone: no difference of large sums
+        return (gram.to(wide) ** 2).sum(dim=(-1, -2)), (z.to(gram.dtype), gram)
+    gram = z.transpose(-1, -2) @ z  # (..., d, d)
+    compute = z.to(gram.dtype)  # the product's dtype: bfloat16 under autocast
+    squared_norms = (compute.to(wide) ** 2).sum(dim=-1)  # (..., n)
+    return (gram.to(wide) ** 2).sum(dim=(-1, -2)) - (squared_norms**2).sum(dim=-1), (compute, gram, squared_norms)
+
+
+def add_off_diagonal_gram_gradient(
+    saved: tuple[th.Tensor, ...], grad_sums: th.Tensor, out: th.Tensor | None = None
+) -> th.Tensor:
+    """
+    The gradient of ``off_diagonal_gram_sums`` times ``grad_sums``: ``4 (G - diag(G)) z`` per leading index, one
+    matrix product (``4 (z M - |z_i|^2 z_i)`` in the ``d x d`` space), in the products' dtype.
+
+    :param saved: The saved tensors of ``off_diagonal_gram_sums``
+    :param grad_sums: Gradient of the sums, shape ``(...)``
+    :param out: Tensor of ``z``'s shape and the products' dtype to add the gradient to in place (``None``: a new one)
+    :return: The gradient (``out`` when given)
+    """
+    compute, gram, *rest = saved
+    scale = 4 * grad_sums
+    if compute.device.type != "cpu" or out is None:
+        if not rest:  # G without its diagonal
+            product = gram @ compute
+        else:  # z M - |z_i|^2 z_i, in the product's dtype (its own rounding is of the same size)
+            product = (compute @ gram).addcmul_(compute, rest[0].unsqueeze(-1).to(compute.dtype), value=-1)
+        if compute.device.type != "cpu":
+            product.mul_(scale[..., None, None])
+            return product if out is None else out.add_(product)
+        # (on CPU by Python scalars: a float32 tensor would make the bfloat16 product go through a float32 copy)
+        for index, value in np.ndenumerate(scale.numpy()):
+            product[index].mul_(float(value))
+        return product
+    for index, value in np.ndenumerate(scale.numpy()):  # CPU, into out: the product accumulates in place
+        alpha = float(value)
+        if not rest:
+            out[index].addmm_(gram[index], compute[index], alpha=alpha)
+        else:
+            norms = rest[0][index].unsqueeze(-1).to(compute.dtype)
+            out[index].addmm_(compute[index], gram[index], alpha=alpha).addcmul_(compute[index], norms, value=-alpha)
+    return out
+
+
 class _SymmetricOffDiagonalSquaredSum(th.autograd.Function):
     """
-    ``sum_{i != j} (z_i^T z_j)**2`` per leading index with its gradient ``4 (G - diag(G)) z`` (``G = z z^T``) in one
-    matrix product; autograd of ``_off_diagonal_squared_sum(z, z)`` would take two and sum them. Computed, as there,
-    in the space that is smaller: ``G`` (``n x n``) with its diagonal zeroed, or ``M = z^T z`` (``d x d``, gradient
-    ``4 (z M - |z_i|^2 z_i)``). The products run in the dtype autocast gives them (bfloat16 under
-    ``mixed_precision="bf16"``), the sums in at least float32; the gradient has ``z``'s dtype.
+    ``off_diagonal_gram_sums`` with its gradient ``add_off_diagonal_gram_gradient`` (one matrix product; autograd of
+    ``_off_diagonal_squared_sum(z, z)`` would take two and sum them); the gradient has ``z``'s dtype.
     """
 
     @staticmethod
     def forward(ctx: Any, z: th.Tensor) -> th.Tensor:
-        n_rows, dim = z.shape[-2], z.shape[-1]
-        wide = th.promote_types(z.dtype, th.float32)  # the sums' dtype: at least float32
-        if dim >= n_rows:
-            z = z.contiguous()  # (a strided view, as the training step passes, makes the CPU product 4x slower)
-            gram = z @ z.transpose(-1, -2)  # (..., n, n)
-            gram.diagonal(dim1=-2, dim2=-1).zero_()  # the off-diagonal entries alone: no difference of large sums
-            ctx.save_for_backward(z.to(gram.dtype), gram)
-            return (gram.to(wide) ** 2).sum(dim=(-1, -2))
-        gram = z.transpose(-1, -2) @ z  # (..., d, d)
-        compute = z.to(gram.dtype)  # the product's dtype: bfloat16 under autocast
-        squared_norms = (compute.to(wide) ** 2).sum(dim=-1)  # (..., n)
-        ctx.save_for_backward(compute, gram, squared_norms)
-        return (gram.to(wide) ** 2).sum(dim=(-1, -2)) - (squared_norms**2).sum(dim=-1)
+        sums, saved = off_diagonal_gram_sums(z)
+        ctx.save_for_backward(*saved)
+        return sums
 
     @staticmethod
     def backward(ctx: Any, grad_output: th.Tensor) -> th.Tensor:
-        compute, gram, *rest = ctx.saved_tensors
-        scale = 4 * grad_output[..., None, None]
-        if not rest:  # G without its diagonal: the gradient is one product, scaled in place
-            product = gram @ compute
-            if product.device.type != "cpu":
-                return product.mul_(scale)
-            # (on CPU by Python scalars: a float32 tensor would make the bfloat16 product go through a float32 copy)
-            for index, value in np.ndenumerate(scale.reshape(scale.shape[:-2]).numpy()):
-                product[index].mul_(float(value))
-            return product
-        (squared_norms,) = rest
-        # (the float32 squared norms widen the difference; autograd returns the gradient in z's dtype)
-        return scale * (compute @ gram - squared_norms.unsqueeze(-1) * compute)
+        return add_off_diagonal_gram_gradient(ctx.saved_tensors, grad_output)
 
 
 def _off_diagonal_squared_sum(x: th.Tensor, y: th.Tensor) -> th.Tensor:

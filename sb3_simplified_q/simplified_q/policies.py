@@ -23,6 +23,7 @@ from stable_baselines3.sac.policies import Actor, SACPolicy
 from torch import nn
 
 from sb3_simplified_q.common.extractors import ImageDictExtractor
+from sb3_simplified_q.common.regularizers import add_off_diagonal_gram_gradient, off_diagonal_gram_sums
 
 CRITIC_NORMS = (None, "layer", "batch")
 #: Optimizers that get ``fused=True`` by default (one kernel per step instead of one per operation and parameter)
@@ -51,9 +52,35 @@ class MixedPrecisionSequential(nn.Sequential):
     def forward(self, x: th.Tensor) -> th.Tensor:
         if self.autocast_dtype is None:
             return super().forward(x)
+        layers, index = list(self), 0
         with th.autocast(x.device.type, dtype=self.autocast_dtype):
-            out = super().forward(x)
-        return out.float() if self.float_output else out
+            while index < len(layers):
+                layer, following = layers[index], layers[index + 1] if index + 1 < len(layers) else None
+                if isinstance(layer, EnsembleLinear) and type(following) is nn.ReLU:  # the ReLU in the product's pass
+                    x, index = layer(x, relu=True), index + 2
+                    continue
+                cpu_bf16 = x.device.type == "cpu" and x.dtype == th.bfloat16
+                x, index = (_CpuBf16Tanh.apply(x) if cpu_bf16 and type(layer) is nn.Tanh else layer(x)), index + 1
+        return x.float() if self.float_output else x
+
+
+class _CpuBf16Tanh(th.autograd.Function):
+    """
+    ``tanh`` of a CPU bfloat16 tensor through float32: the same values and gradient bit for bit as PyTorch's bfloat16
+    kernel, which is slower than the two casts and the float32 kernel together (measured 119 against 43 us at
+    256x256, one thread).
+    """
+
+    @staticmethod
+    def forward(ctx: Any, x: th.Tensor) -> th.Tensor:
+        out = x.float().tanh().to(x.dtype)
+        ctx.save_for_backward(out)
+        return out
+
+    @staticmethod
+    def backward(ctx: Any, grad_output: th.Tensor) -> th.Tensor:
+        (out,) = ctx.saved_tensors
+        return th.ops.aten.tanh_backward(grad_output, out)
 
 
 class EnsembleLinear(nn.Module):
@@ -85,16 +112,19 @@ class EnsembleLinear(nn.Module):
             self._weight_cast = (key, self.weight.detach().to(th.bfloat16))
         return self._weight_cast[1]
 
-    def forward(self, x: th.Tensor) -> th.Tensor:
+    def forward(self, x: th.Tensor, relu: bool = False) -> th.Tensor:
         """
         :param x: Input shared by every member ``(B, in_features)`` or one per member ``(n_members, B, in_features)``
+        :param relu: Apply a ReLU to the output (on the CPU bf16 path in the product's own pass: see
+            ``MixedPrecisionSequential``, which passes it for an ``nn.ReLU`` that follows the layer)
         :return: ``(n_members, B, out_features)``
         """
         if x.device.type == "cpu" and th.is_autocast_enabled("cpu") and th.get_autocast_dtype("cpu") == th.bfloat16:
-            return _CpuBf16EnsembleLinear.apply(x, self.weight, self.bias, self._bf16_weight())
+            return _CpuBf16EnsembleLinear.apply(x, self.weight, self.bias, self._bf16_weight(), relu)
         if x.dim() == 2:
             x = x.expand(self.weight.shape[0], -1, -1)
-        return th.baddbmm(self.bias, x, self.weight)
+        out = th.baddbmm(self.bias, x, self.weight)
+        return th.relu(out) if relu else out
 
 
 #: Input widths from which the CPU bf16 weight gradient reads its input through a padded copy (see ``_with_ones``)
@@ -152,19 +182,39 @@ class _CpuBf16EnsembleLinear(th.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx: Any, x: th.Tensor, weight: th.Tensor, bias: th.Tensor, weight_bf16: th.Tensor) -> th.Tensor:
-        """``weight_bf16``: ``weight`` cast to bfloat16 (``EnsembleLinear._bf16_weight``)."""
+    def forward(
+        ctx: Any, x: th.Tensor, weight: th.Tensor, bias: th.Tensor, weight_bf16: th.Tensor, relu: bool
+    ) -> th.Tensor:
+        """``weight_bf16``: ``weight`` cast to bfloat16 (``EnsembleLinear._bf16_weight``); ``relu``: ReLU of the output."""
         n_members = weight.shape[0]
         compute = x.to(th.bfloat16)
-        members = compute.expand(n_members, -1, -1) if compute.dim() == 2 else compute
-        ctx.save_for_backward(compute, weight_bf16)
+        if relu and _fused_linear_relu(compute, weight):
+            # oneDNN's product with the bias and the ReLU in its epilogue, per member: no pass for the bias, none for
+            # the ReLU (the same values as baddbmm then relu, bit for bit)
+            bias_bf16 = bias.to(th.bfloat16)
+            out = th.stack(
+                [
+                    th.ops.mkldnn._linear_pointwise(
+                        compute if compute.dim() == 2 else compute[i], weight_bf16[i].T, bias_bf16[i, 0], "relu", [], ""
+                    )
+                    for i in range(n_members)
+                ]
+            )
+        else:
+            members = compute.expand(n_members, -1, -1) if compute.dim() == 2 else compute
+            out = th.baddbmm(bias.to(th.bfloat16), members, weight_bf16)
+            if relu:
+                out = out.relu_()
+        ctx.save_for_backward(compute, weight_bf16, out if relu else None)
         ctx.x_dtype = x.dtype
-        return th.baddbmm(bias.to(th.bfloat16), members, weight_bf16)
+        return out
 
     @staticmethod
     def backward(ctx: Any, grad_output: th.Tensor) -> tuple[th.Tensor | None, ...]:
-        compute, weight_bf16 = ctx.saved_tensors
+        compute, weight_bf16, out = ctx.saved_tensors
         grad = grad_output.to(th.bfloat16)
+        if out is not None:  # through the ReLU
+            grad = th.ops.aten.threshold_backward(grad, out, 0)
         grad_x = grad_weight = grad_bias = None
         if ctx.needs_input_grad[0]:
             grad_x = th.bmm(grad, weight_bf16.mT)
@@ -177,7 +227,23 @@ class _CpuBf16EnsembleLinear(th.autograd.Function):
             # (each cast to a contiguous float32 tensor: the parameter's .grad takes it without another copy)
             grad_weight = product[:, :-1].float() if ctx.needs_input_grad[1] else None
             grad_bias = product[:, -1:].float() if ctx.needs_input_grad[2] else None
-        return grad_x, grad_weight, grad_bias, None
+        return grad_x, grad_weight, grad_bias, None, None
+
+
+#: Output widths from which a CPU bf16 ``EnsembleLinear`` with a ReLU on a per-member input uses oneDNN's fused product
+#: (measured at 2048: 30.0 against 33.6 ms for baddbmm then relu, 1536 rows, one thread; at 256 the stack of the
+#: members' outputs costs more than the fusion saves). A shared input takes it at every width.
+FUSED_RELU_MIN_WIDTH = 1024
+
+
+def _fused_linear_relu(x: th.Tensor, weight: th.Tensor) -> bool:
+    """Whether the CPU bf16 product with a ReLU takes oneDNN's fused kernel (where this PyTorch build has it)."""
+    if not (_HAS_FUSED_LINEAR and th.ops.mkldnn._is_mkldnn_bf16_supported()):
+        return False
+    return x.dim() == 2 or weight.shape[-1] >= FUSED_RELU_MIN_WIDTH
+
+
+_HAS_FUSED_LINEAR = th.backends.mkldnn.is_available() and hasattr(th.ops.mkldnn, "_linear_pointwise")
 
 
 class _EnsembleHeads(th.autograd.Function):
@@ -186,33 +252,48 @@ class _EnsembleHeads(th.autograd.Function):
     dtype. The backward computes the features' gradient in their dtype, and takes the weights' gradient as
     ``g^T phi`` (a loop over ``nn.Linear`` heads would stack their gradients back together, and autograd's
     ``phi^T g`` reads ``phi`` transposed, a slow path on CPU).
+
+    With ``gram_start``, it also returns the off-diagonal Gram sums of the features' rows from ``gram_start`` on
+    (``off_diagonal_gram_sums``: the NTK penalty's), and the backward adds their gradient in place to the heads' one.
+    Features used by two functions would get two full-size gradients (one of them a zero-padded copy of the rows'),
+    then their sum: three passes over the largest tensor of the update.
     """
 
     @staticmethod
-    def forward(ctx: Any, phis: th.Tensor, weight: th.Tensor, bias: th.Tensor) -> th.Tensor:
+    def forward(
+        ctx: Any, phis: th.Tensor, weight: th.Tensor, bias: th.Tensor, gram_start: int | None
+    ) -> tuple[th.Tensor, th.Tensor]:
         """
         :param phis: Features ``(n, B, d)``
         :param weight: Head weights ``(n, 1, d)``
         :param bias: Head biases ``(n, 1, 1)``
-        :return: Q-values ``(n, B)``, float32
+        :param gram_start: First row of the Gram sums (``None``: no sums)
+        :return: Q-values ``(n, B)``, float32, and the Gram sums ``(n,)`` (zeros without ``gram_start``)
         """
         wide = phis.float()
-        ctx.save_for_backward(wide, weight)
-        ctx.phis_dtype = phis.dtype
-        return th.baddbmm(bias, wide, weight.mT).squeeze(-1)
+        if gram_start is None:
+            sums, saved = wide.new_zeros(phis.shape[0]), ()
+            ctx.mark_non_differentiable(sums)
+        else:
+            sums, saved = off_diagonal_gram_sums(phis[:, gram_start:])
+        ctx.save_for_backward(wide, weight, *saved)
+        ctx.phis_dtype, ctx.gram_start = phis.dtype, gram_start
+        return th.baddbmm(bias, wide, weight.mT).squeeze(-1), sums
 
     @staticmethod
-    def backward(ctx: Any, grad_q: th.Tensor) -> tuple[th.Tensor | None, ...]:
-        wide, weight = ctx.saved_tensors
+    def backward(ctx: Any, grad_q: th.Tensor, grad_sums: th.Tensor) -> tuple[th.Tensor | None, ...]:
+        wide, weight, *gram_saved = ctx.saved_tensors
         grad = grad_q.unsqueeze(-1)  # (n, B, 1)
         grad_phis = grad_weight = grad_bias = None
         if ctx.needs_input_grad[0]:  # the outer product g w^T, computed in the features' dtype
             grad_phis = th.bmm(grad.to(ctx.phis_dtype), weight.to(ctx.phis_dtype))
+            if gram_saved:
+                add_off_diagonal_gram_gradient(gram_saved, grad_sums, out=grad_phis[:, ctx.gram_start :])
         if ctx.needs_input_grad[1]:
             grad_weight = th.bmm(grad.mT, wide)
         if ctx.needs_input_grad[2]:
             grad_bias = grad.sum(dim=1, keepdim=True)
-        return grad_phis, grad_weight, grad_bias
+        return grad_phis, grad_weight, grad_bias, None
 
 
 class EnsembleLayerNorm(nn.LayerNorm):
@@ -358,10 +439,27 @@ class FeatureCritic(BaseModel):
         :return: Q-values ``(n_critics, B)``, float32, and features ``(n_critics, B, latent_dim)`` in the trunk's
             dtype: bfloat16 under ``mixed_precision="bf16"`` (the regularisers' products run in bfloat16 there anyway)
         """
+        q_values, phis, _ = self.q_features_and_gram(embedding, actions, None)
+        return q_values, phis
+
+    def q_features_and_gram(
+        self, embedding: th.Tensor, actions: th.Tensor, gram_start: int | None
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """
+        ``q_and_features`` and, in the same autograd node, the off-diagonal Gram sums of each critic's features from
+        row ``gram_start`` on (``off_diagonal_gram_sums``; ``ntk_gram_penalty`` is their mean over the ``n**2``
+        entries): the features' two gradients are computed into one tensor.
+
+        :param embedding: Observation features from ``embed``, shape ``(B, features_dim)``
+        :param actions: Actions in ``[-1, 1]``, shape ``(B, action_dim)``
+        :param gram_start: First row of the Gram sums (``None``: zeros, no gradient)
+        :return: Q-values ``(n_critics, B)``, features ``(n_critics, B, latent_dim)``, Gram sums ``(n_critics,)``
+        """
         phis = self.trunk(th.cat([embedding, actions], dim=1))
         weight = th.stack([head.weight for head in self.heads])  # (n_critics, 1, latent_dim)
         bias = th.stack([head.bias for head in self.heads]).unsqueeze(-1)  # (n_critics, 1, 1)
-        return _EnsembleHeads.apply(phis, weight, bias), phis
+        q_values, sums = _EnsembleHeads.apply(phis, weight, bias, gram_start)
+        return q_values, phis, sums
 
     def features(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
         """

@@ -29,7 +29,6 @@ from sb3_simplified_q.common.regularizers import (
     cql_penalty,
     dr3_penalty,
     feature_dot_abs_mean,
-    ntk_gram_penalty,
     ntk_penalty,
     uniform_log_density,
 )
@@ -531,7 +530,11 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
                     pieces += [(embedding, proposed_actions[k]) for k in range(n_proposed)]
                 if needs_next_features:
                     pieces.append((self.critic.embed(data.next_observations), next_actions))
-                q_all, phi_all = self.critic.q_and_features(th.cat([p[0] for p in pieces]), th.cat([p[1] for p in pieces]))
+                # the NTK gram penalty of [Phi(s, a_u); Phi(s_n, a_n)], the rows from n_batch on, in the heads' autograd node
+                fused_gram = self.ntk_coef > 0 and self.ntk_mode == "gram" and n_proposed == 1
+                q_all, phi_all, gram_sums = self.critic.q_features_and_gram(
+                    th.cat([p[0] for p in pieces]), th.cat([p[1] for p in pieces]), n_batch if fused_gram else None
+                )
                 q_chunks, phi_chunks = q_all.split(n_batch, dim=1), phi_all.split(n_batch, dim=1)
                 q_data, phi_data = q_chunks[0], phi_chunks[0]
                 q_proposed = th.stack(q_chunks[1 : 1 + n_proposed], dim=1) if needs_uniform else None
@@ -564,11 +567,10 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
                 if self.ntk_coef > 0:
                     assert phi_next is not None
                     assert phi_uniform is not None
-                    with self._gram_autocast():
-                        if self.ntk_mode == "gram" and n_proposed == 1:
-                            # [Phi(s, a_u); Phi(s_n, a_n)] lie side by side in the joint forward pass: a view, no copy
-                            ntk_loss = ntk_gram_penalty(phi_all[:, n_batch:])
-                        else:
+                    if fused_gram:  # (the mean over the (2B)^2 entries: ntk_gram_penalty)
+                        ntk_loss = (gram_sums / (phi_all.shape[1] - n_batch) ** 2).sum()
+                    else:
+                        with self._gram_autocast():
                             ntk_loss = ntk_penalty(phi_next.float(), phi_uniform.float(), mode=self.ntk_mode)
                     critic_loss = critic_loss + self.ntk_coef * ntk_loss
                 if self.dr3_coef > 0:
