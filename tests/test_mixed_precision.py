@@ -4,7 +4,9 @@ import torch as th
 from stable_baselines3.common.logger import configure
 
 from sb3_simplified_q import SimplifiedQ
-from sb3_simplified_q.simplified_q.policies import EnsembleLinear
+from sb3_simplified_q.common.regularizers import ntk_gram_penalty
+from sb3_simplified_q.simplified_q import policies
+from sb3_simplified_q.simplified_q.policies import EnsembleLinear, MixedPrecisionSequential, _EnsembleHeads
 
 LOSSES = ("critic_loss", "td_loss", "cql_loss", "ntk_loss", "actor_loss", "q_mean")
 
@@ -249,3 +251,62 @@ def test_train_with_cached_casts_equals_train_without(monkeypatch, scope):
     found = params_after(other)
     same = all(th.equal(a, b) for a, b in zip(cached, found))
     assert same if scope == "no cache" else not same
+
+
+@pytest.mark.parametrize("shared", [True, False])
+@pytest.mark.parametrize("width", [24, 1030])  # below and above FUSED_RELU_MIN_WIDTH
+@pytest.mark.parametrize("fused_kernel", [True, False])  # oneDNN's fused product, or the fallback of a build without it
+def test_cpu_bf16_linear_relu_equals_linear_then_relu(shared, width, fused_kernel, monkeypatch):
+    """EnsembleLinear -> ReLU in a MixedPrecisionSequential runs as one product with the ReLU in it: the same output
+    bit for bit as the layer then the ReLU, and the same gradients."""
+    if fused_kernel and not policies._HAS_FUSED_LINEAR:
+        pytest.skip("this PyTorch build has no oneDNN fused linear")
+    monkeypatch.setattr(policies, "_HAS_FUSED_LINEAR", fused_kernel)
+    th.manual_seed(0)
+    trunk = MixedPrecisionSequential(
+        EnsembleLinear(2, 16, width), th.nn.ReLU(), autocast_dtype=th.bfloat16, float_output=False
+    )
+    x = th.randn(40, 16) if shared else th.randn(2, 40, 16)
+    g = th.randn(2, 40, width).bfloat16()
+
+    def run(fuse: bool) -> tuple[th.Tensor, ...]:
+        inputs = x.clone().requires_grad_(True)
+        trunk.zero_grad()
+        with th.autocast("cpu", dtype=th.bfloat16):
+            out = trunk(inputs) if fuse else th.relu(trunk[0](inputs))
+        out.backward(g)
+        return out.detach(), inputs.grad, trunk[0].weight.grad.clone(), trunk[0].bias.grad.clone()
+
+    found, expected = run(True), run(False)
+    assert (found[0] == 0).float().mean() > 0.3  # the ReLU is applied
+    for a, b in zip(found, expected):
+        assert th.equal(a, b)
+
+
+@pytest.mark.parametrize("dtype", [th.float32, th.bfloat16])
+@pytest.mark.parametrize("rows", [6, 40])  # the n x n and the d x d space of the Gram sums (d = 16)
+def test_heads_with_gram_equal_heads_plus_gram_penalty(dtype, rows):
+    """The heads' node with the Gram sums of the rows from gram_start on gives the Q-values of the heads, the sums of
+    ntk_gram_penalty, and the gradients of both terms as two separate functions."""
+    th.manual_seed(0)
+    phis = th.randn(2, 10 + rows, 16).to(dtype).requires_grad_(True)
+    weight, bias = th.randn(2, 1, 16), th.randn(2, 1, 1)
+    g_q, g_sums = th.randn(2, 10 + rows), th.tensor([0.7, -1.3])
+
+    q, sums = _EnsembleHeads.apply(phis, weight, bias, 10)
+    (head_grad,) = th.autograd.grad(q, phis, g_q, retain_graph=True)
+    (gram_grad,) = th.autograd.grad(sums, phis, g_sums, retain_graph=True)
+    (both,) = th.autograd.grad((q, sums), phis, (g_q, g_sums))
+
+    q_ref, _ = _EnsembleHeads.apply(phis, weight, bias, None)
+    th.testing.assert_close(q, q_ref, rtol=0, atol=0)
+    reference = phis.detach().float().requires_grad_(True)
+    per_critic = th.stack([ntk_gram_penalty(reference[i, 10:]) * rows**2 for i in range(2)])
+    th.testing.assert_close(sums, per_critic.detach(), rtol=2e-2 if dtype == th.bfloat16 else 1e-5, atol=1e-3)
+    (per_critic * g_sums).sum().backward()
+    tolerance = dict(rtol=3e-2, atol=3e-2 * reference.grad.abs().max().item()) if dtype == th.bfloat16 else {}
+    th.testing.assert_close(gram_grad.float(), reference.grad, **tolerance)
+    assert th.all(gram_grad[:, :10] == 0)  # the rows before gram_start get none of it
+    outer = g_q[..., None].to(dtype).float() * weight.to(dtype).float()  # g w^T of the operands in the features' dtype
+    th.testing.assert_close(head_grad.float(), outer.to(dtype).float())
+    th.testing.assert_close(both.float(), head_grad.float() + gram_grad.float(), **tolerance)

@@ -182,9 +182,7 @@ class _CpuBf16EnsembleLinear(th.autograd.Function):
     """
 
     @staticmethod
-    def forward(
-        ctx: Any, x: th.Tensor, weight: th.Tensor, bias: th.Tensor, weight_bf16: th.Tensor, relu: bool
-    ) -> th.Tensor:
+    def forward(ctx: Any, x: th.Tensor, weight: th.Tensor, bias: th.Tensor, weight_bf16: th.Tensor, relu: bool) -> th.Tensor:
         """``weight_bf16``: ``weight`` cast to bfloat16 (``EnsembleLinear._bf16_weight``); ``relu``: ReLU of the output."""
         n_members = weight.shape[0]
         compute = x.to(th.bfloat16)
