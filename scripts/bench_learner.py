@@ -12,8 +12,8 @@ Gradient updates per second of the learners, measured in one run so that the rat
     of the bf16 update, its CPU time by op group.
 [d] bf16 autocast vs float32 on the same blocks, fused Adam (our default) vs torch's CPU default (a loop over the
     parameters) on the paper block; the batched critic ensemble vs a loop over critics; the NTK gram penalty's
-    one-product gradient vs autograd of its pair form; the latent cache's encoding of one frame in float32 and under
-    bf16 autocast.
+    one-product gradient vs autograd of its pair form; the latent cache's encoding of one frame in float32 and in bf16
+    (``mixed_precision="bf16"``).
 
 The script calls ``keep_freed_memory`` first; ``--default-allocator`` leaves glibc malloc's defaults (run it both ways
 to compare: malloc's state cannot be reset within one process). Elsewhere only ``train()`` is timed (sampling
@@ -394,14 +394,14 @@ def main() -> None:
             "[d] NTK gram penalty, 2 critics x 1024 rows x 2048, forward + backward: "
             + ", ".join(f"{name} {1e3 * t:.1f} ms" for name, t in ntk.items())
         )
-        buffer = frozen(256).replay_buffer
-        frame = np.zeros((1, *buffer.image_observation_space["image"].shape), np.uint8)
         encode = {}
-        for name, context in (("fp32", contextlib.nullcontext), ("bf16 autocast", lambda: th.autocast("cpu", th.bfloat16))):
-            with context():
-                encode[name] = best_seconds(lambda: buffer.latents("image", frame), rep + 2, 10)
+        for name, mixed_precision in (("fp32", None), ("bf16 (mixed_precision)", "bf16")):
+            buffer = frozen(256, mixed_precision=mixed_precision).replay_buffer
+            frame = np.zeros((1, *buffer.image_observation_space["image"].shape), np.uint8)
+            encode[name] = best_seconds(lambda buffer=buffer, frame=frame: buffer.latents("image", frame), rep + 2, 10)
         print(
-            f"[d] latent cache, encoding of one frame ({buffer.n_copies} images: it and its shifted copies): "
+            f"[d] latent cache, encoding of one frame ({buffer.n_copies} images: it and its shifted copies; channels-last "
+            "encoder, in bf16 a cached bf16 copy of it): "
             + ", ".join(f"{name} {1e3 * t:.2f} ms" for name, t in encode.items())
         )
     print(f"load average {os.getloadavg()[0]:.1f} at the end")
