@@ -197,7 +197,7 @@ def best_seconds(run: Callable[[], object], repeats: int, calls: int) -> float:
 
 #: Profiler op names -> the groups ``profile_shares`` reports
 PROFILE_GROUPS = {
-    "matmul": ("aten::bmm", "aten::baddbmm", "aten::mm", "aten::addmm", "aten::matmul"),
+    "matmul": ("aten::bmm", "aten::baddbmm", "aten::mm", "aten::addmm", "aten::matmul", "mkldnn::_linear_pointwise"),
     "casts": ("aten::copy_", "aten::_to_copy"),
     "Adam": ("aten::_foreach", "aten::_fused_adam", "aten::lerp", "aten::addcdiv", "aten::addcmul", "aten::sqrt"),
     "cat/stack": ("aten::cat", "aten::stack"),
