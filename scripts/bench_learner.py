@@ -14,6 +14,8 @@ Gradient updates per second of the learners, measured in one run so that the rat
     parameters) on the paper block; the batched critic ensemble vs a loop over critics; the NTK gram penalty's
     one-product gradient vs autograd of its pair form; the latent cache's encoding of one frame in float32 and in bf16
     (``mixed_precision="bf16"``).
+[e] kernels: PyTorch's bf16 tanh vs tanh through float32; a bf16 critic layer + ReLU as baddbmm then relu vs oneDNN's
+    fused product; the image encoder in the standard layout vs channels-last.
 
 The script calls ``keep_freed_memory`` first; ``--default-allocator`` leaves glibc malloc's defaults (run it both ways
 to compare: malloc's state cannot be reset within one process). Elsewhere only ``train()`` is timed (sampling
@@ -49,7 +51,7 @@ from sb3_simplified_q.common.extractors import ImageEncoder, image_policy_kwargs
 from sb3_simplified_q.common.latent_cache import LatentCacheReplayBuffer
 from sb3_simplified_q.common.performance import keep_freed_memory
 from sb3_simplified_q.common.regularizers import _off_diagonal_squared_sum, ntk_gram_penalty
-from sb3_simplified_q.simplified_q.policies import make_feature_trunk
+from sb3_simplified_q.simplified_q.policies import EnsembleLinear, make_feature_trunk
 
 #: The paper's update (CQL penalty, beta 0.2, 3-step returns, no target critic): what "auto" gives with demos, set here
 #: explicitly (the benchmark calls train() without learn(), where "auto" would keep SAC's target critic)
@@ -237,7 +239,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--e2e-updates", type=int, default=3, help="updates timed in E2E mode (scaled to 60)")
-    parser.add_argument("--skip", nargs="*", default=[], choices=["a", "b", "c", "d"])
+    parser.add_argument("--skip", nargs="*", default=[], choices=["a", "b", "c", "d", "e"])
     parser.add_argument("--default-allocator", action="store_true", help="leave glibc malloc's defaults throughout")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
@@ -404,7 +406,46 @@ def main() -> None:
             "encoder, in bf16 a cached bf16 copy of it): "
             + ", ".join(f"{name} {1e3 * t:.2f} ms" for name, t in encode.items())
         )
+    if "e" not in args.skip:
+        print("[e] " + "; ".join(kernel_lines(rep + 2)))
     print(f"load average {os.getloadavg()[0]:.1f} at the end")
+
+
+def kernel_lines(repeats: int) -> list[str]:
+    """The CPU kernels the bf16 path and the encoder choose between, each against its alternative (forward passes)."""
+    from sb3_simplified_q.simplified_q.policies import _CpuBf16Tanh
+
+    lines = []
+    x = th.randn(256, 256).bfloat16()
+    bf16_tanh = best_seconds(lambda: x.tanh(), repeats, 50)
+    via_fp32 = best_seconds(lambda: _CpuBf16Tanh.apply(x), repeats, 50)
+    lines.append(f"tanh of 256x256 bf16: bf16 kernel {1e6 * bf16_tanh:.0f} us, through float32 {1e6 * via_fp32:.0f} us")
+    layer = EnsembleLinear(2, 2048, 2048)
+    h = th.randn(2, 1536, 2048)
+    with th.no_grad(), th.autocast("cpu", th.bfloat16):
+        unfused = best_seconds(lambda: th.relu(layer(h)), repeats, 2)
+        fused = best_seconds(lambda: layer(h, relu=True), repeats, 2)
+    lines.append(
+        f"EnsembleLinear 2x2048x2048 + ReLU on 1536 rows, bf16: baddbmm then relu {1e3 * unfused:.1f} ms, "
+        f"oneDNN's fused product {1e3 * fused:.1f} ms"
+    )
+    encoder, standard = ImageEncoder((3, 64, 64)).eval(), ImageEncoder((3, 64, 64)).eval()
+    standard.cnn.to(memory_format=th.contiguous_format)
+    images = th.rand(5, 3, 64, 64)
+    times = {}
+    with th.no_grad():
+        for dtype in (None, th.bfloat16):
+            with th.autocast("cpu", dtype or th.float32, enabled=dtype is not None):
+                times[dtype, "standard"] = best_seconds(lambda: standard.mlp(standard.cnn(images)), repeats, 10)
+                times[dtype, "channels-last"] = best_seconds(lambda: encoder(images), repeats, 10)
+    lines.append(
+        "ImageEncoder on 5 images, standard / channels-last: "
+        + ", ".join(
+            f"{name} {1e3 * times[dtype, 'standard']:.2f} / {1e3 * times[dtype, 'channels-last']:.2f} ms"
+            for dtype, name in ((None, "fp32"), (th.bfloat16, "bf16 autocast"))
+        )
+    )
+    return lines
 
 
 class _Stack(nn.Module):
