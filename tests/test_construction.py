@@ -21,6 +21,7 @@ from stable_baselines3.common.type_aliases import TrainFrequencyUnit
 from sb3_simplified_q import SimplifiedQ
 from sb3_simplified_q.common.buffers import DemoReplayBuffer, DictDemoReplayBuffer
 from sb3_simplified_q.common.datasets import DemoDataset
+from sb3_simplified_q.simplified_q import policies as policies_module
 from sb3_simplified_q.simplified_q import simplified_q as sq_module
 from tests.conftest import ChainEnv, DictImageEnv, chain_demos
 
@@ -524,18 +525,20 @@ def test_learn_offline_takes_positional_arguments():
     assert model.logger.name_to_value == {}  # dumped every step (log_interval=1)
 
 
-def test_ntk_gram_runs_under_the_mixed_precision_autocast(monkeypatch):
+def test_ntk_penalties_run_in_the_mixed_precision_dtype(monkeypatch):
     seen = []
 
-    def recording(penalty):
+    def record(module, name, describe):
+        original = getattr(module, name)
+
         def run(*args, **kwargs):
-            seen.append((penalty.__name__, th.is_autocast_enabled("cpu") and th.get_autocast_dtype("cpu")))
-            return penalty(*args, **kwargs)
+            seen.append((name, describe(*args)))
+            return original(*args, **kwargs)
 
-        return run
+        monkeypatch.setattr(module, name, run)
 
-    for name in ("ntk_penalty", "ntk_gram_penalty"):
-        monkeypatch.setattr(sq_module, name, recording(getattr(sq_module, name)))
+    record(sq_module, "ntk_penalty", lambda *args: th.is_autocast_enabled("cpu") and th.get_autocast_dtype("cpu"))
+    record(policies_module, "off_diagonal_gram_sums", lambda z: z.dtype)
     env = ChainEnv(n_states=3)
     for mixed_precision in (None, "bf16"):
         for ntk_mode in ("gram", "cross"):
@@ -549,8 +552,9 @@ def test_ntk_gram_runs_under_the_mixed_precision_autocast(monkeypatch):
                 device="cpu",
             )
             model.learn_offline(1)
-    # the gram mode takes the view of the joint forward's features, the cross mode pairs them
-    expected = [("ntk_gram_penalty", False), ("ntk_penalty", False), ("ntk_gram_penalty", th.bfloat16)]
+    # the gram mode: the heads' autograd node takes the Gram sums of the joint forward's features in their dtype
+    # (bfloat16 under mixed precision); the cross mode pairs the features under the autocast
+    expected = [("off_diagonal_gram_sums", th.float32), ("ntk_penalty", False), ("off_diagonal_gram_sums", th.bfloat16)]
     assert seen == [*expected, ("ntk_penalty", th.bfloat16)]
 
 
