@@ -235,13 +235,21 @@ FUSED_RELU_MIN_WIDTH = 1024
 
 
 def _fused_linear_relu(x: th.Tensor, weight: th.Tensor) -> bool:
-    """Whether the CPU bf16 product with a ReLU takes oneDNN's fused kernel (where this PyTorch build has it)."""
-    if not (_HAS_FUSED_LINEAR and th.ops.mkldnn._is_mkldnn_bf16_supported()):
+    """Whether the CPU bf16 product with a ReLU takes oneDNN's fused kernel (where this PyTorch build and CPU have it)."""
+    return _HAS_FUSED_LINEAR and (x.dim() == 2 or weight.shape[-1] >= FUSED_RELU_MIN_WIDTH)
+
+
+def _has_fused_linear() -> bool:
+    """Whether oneDNN's fused linear is in this PyTorch build and runs bfloat16 on this CPU."""
+    try:
+        mkldnn = th.ops.mkldnn
+        in_build = th.backends.mkldnn.is_available() and hasattr(mkldnn, "_linear_pointwise")
+        return bool(in_build and mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
         return False
-    return x.dim() == 2 or weight.shape[-1] >= FUSED_RELU_MIN_WIDTH
 
 
-_HAS_FUSED_LINEAR = th.backends.mkldnn.is_available() and hasattr(th.ops.mkldnn, "_linear_pointwise")
+_HAS_FUSED_LINEAR = _has_fused_linear()
 
 
 class _EnsembleHeads(th.autograd.Function):
