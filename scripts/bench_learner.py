@@ -51,7 +51,7 @@ from sb3_simplified_q.common.extractors import ImageEncoder, image_policy_kwargs
 from sb3_simplified_q.common.latent_cache import LatentCacheReplayBuffer
 from sb3_simplified_q.common.performance import keep_freed_memory
 from sb3_simplified_q.common.regularizers import _off_diagonal_squared_sum, ntk_gram_penalty
-from sb3_simplified_q.simplified_q.policies import EnsembleLinear, make_feature_trunk
+from sb3_simplified_q.simplified_q.policies import EnsembleLinear, _CpuBf16Tanh, make_feature_trunk
 
 #: The paper's update (CQL penalty, beta 0.2, 3-step returns, no target critic): what "auto" gives with demos, set here
 #: explicitly (the benchmark calls train() without learn(), where "auto" would keep SAC's target critic)
@@ -413,8 +413,6 @@ def main() -> None:
 
 def kernel_lines(repeats: int) -> list[str]:
     """The CPU kernels the bf16 path and the encoder choose between, each against its alternative (forward passes)."""
-    from sb3_simplified_q.simplified_q.policies import _CpuBf16Tanh
-
     lines = []
     x = th.randn(256, 256).bfloat16()
     bf16_tanh = best_seconds(lambda: x.tanh(), repeats, 50)

@@ -135,9 +135,10 @@ def _with_ones(x: th.Tensor) -> th.Tensor:
     """
     ``[x, 1]`` (``(..., n, d + 1)``): ``[x, 1]^T g`` is the weight gradient with the bias gradient as its last row,
     in one product. From ``d = PADDED_WEIGHT_GRAD_MIN_WIDTH`` it is a view of a buffer 16 columns wider: on CPU,
-    bfloat16 ``bmm(x.mT, g)`` with a contiguous ``x`` takes a path about half as fast as with a strided one
-    (measured at ``d = 2048``: 460 against 850 GFLOP/s, one thread, for a copy of about 1 ms); at ``d = 256`` the
-    strided path is the slower one.
+    bfloat16 ``bmm(x.mT, g)`` with a contiguous ``x`` takes a path about half as fast as with a strided one, which
+    ``bmm`` copies, transposed, into a contiguous operand (measured at ``d = 2048``, 1536 rows, one thread: 460 against
+    850 GFLOP/s with both copies counted, the buffer's about 1-2 ms and the transposed one about 5 ms); at ``d = 256``
+    the strided path is the slower one.
     """
     dim = x.shape[-1]
     buffer = x.new_empty((*x.shape[:-1], dim + (16 if dim >= PADDED_WEIGHT_GRAD_MIN_WIDTH else 1)))
