@@ -5,8 +5,8 @@ Gradient updates per second of the learners, measured in one run so that the rat
 [b] image task (64x64x3 image + proprio + vacuum), batch 256: SB3's SAC with MultiInputPolicy defaults (NatureCNN)
     vs SimplifiedQ with a frozen encoder and the latent cache (at SAC's widths and at the paper's widths). Both
     buffers are filled the same way, one env transition at a time through ``replay_buffer.add``, and that insertion
-    is timed: the latent cache pays its encoder there, SAC inside every update. The ratios count, per update, the
-    update plus the insertion of one transition (one update per env step, the paper's UTD).
+    is timed: the latent cache pays its encoder there (in batches of its queued steps), SAC inside every update. The
+    ratios count, per update, the update plus the insertion of one transition (one update per env step, the paper's UTD).
 [c] the paper's block: 60 updates at batch 512, actor 64x64 tanh, twin 2048x2048 ReLU critics, frozen encoder + cache;
     end to end (E2E, an encoder each for actor and critic), timed over fewer updates and scaled to 60; a torch profile
     of the bf16 update, its CPU time by op group.
@@ -147,7 +147,8 @@ def fill_online(model, n_transitions: int) -> float:
     """
     Fill a replay buffer step by step with random transitions (as the model's env gives them).
 
-    :return: Seconds per transition spent in ``replay_buffer.add`` (the env's own time excluded)
+    :return: Seconds per transition spent in ``replay_buffer.add`` (the env's own time excluded), and in the read
+        that stores the steps the latent cache still queues (``LatentCacheReplayBuffer``'s batched insertion)
     """
     env = model.get_env()
     obs = env.reset()
@@ -159,7 +160,9 @@ def fill_online(model, n_transitions: int) -> float:
         model.replay_buffer.add(obs, next_obs, action, reward, done, infos)
         spent += time.perf_counter() - start
         obs = next_obs
-    return spent / n_transitions
+    start = time.perf_counter()
+    model.replay_buffer.size()
+    return (spent + time.perf_counter() - start) / n_transitions
 
 
 def prepared(model, n_transitions: int):
@@ -401,9 +404,11 @@ def main() -> None:
             buffer = frozen(256, mixed_precision=mixed_precision).replay_buffer
             frame = np.zeros((1, *buffer.image_observation_space["image"].shape), np.uint8)
             encode[name] = best_seconds(lambda buffer=buffer, frame=frame: buffer.latents("image", frame), rep + 2, 10)
+            frames = np.repeat(frame, 60, axis=0)  # an attempt's frames, as the queued insertion encodes them
+            encode[f"{name} in a batch of 60"] = best_seconds(lambda b=buffer, f=frames: b.latents("image", f), rep, 1) / 60
         print(
             f"[d] latent cache, encoding of one frame ({buffer.n_copies} images: it and its shifted copies; channels-last "
-            "encoder, in bf16 a cached bf16 copy of it): "
+            "encoder, in bf16 a cached bf16 copy of it), alone and per frame in a batch: "
             + ", ".join(f"{name} {1e3 * t:.2f} ms" for name, t in encode.items())
         )
     if "e" not in args.skip:

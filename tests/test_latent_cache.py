@@ -196,3 +196,102 @@ def test_async_learning_with_the_cache():
     # batches sampled afterwards hold cached latents (not images)
     obs = model.replay_buffer.sample(4).observations
     assert obs["image"].shape == (4, SMALL_ENCODER["latent_dim"]) and th.isfinite(obs["image"]).all()
+
+
+def two_env_steps(n_steps: int, seed: int) -> list[tuple]:
+    """Steps of two envs: lane 0 ends an episode at step 4 (a success), lane 1 starts anew at step 6 without a done."""
+    rng = np.random.default_rng(seed)
+
+    def frame() -> dict[str, np.ndarray]:
+        return {
+            "image": rng.integers(0, 256, (2, 64, 64, 3), dtype=np.uint8),
+            "proprio": rng.standard_normal((2, 5)).astype(np.float32),
+            "vacuum": rng.standard_normal((2, 1)).astype(np.float32),
+        }
+
+    steps, obs = [], frame()
+    for t in range(n_steps):
+        next_obs = frame()
+        done = np.array([t == 4, False])
+        infos = [{"is_success": t == 4, "TimeLimit.truncated": False}, {}]
+        steps.append((obs, next_obs, rng.uniform(-1, 1, (2, 3)).astype(np.float32), rng.standard_normal(2), done, infos))
+        obs = {key: value.copy() for key, value in next_obs.items()}
+        if t == 4:  # lane 0 resets
+            obs = {key: np.concatenate([frame()[key][:1], value[1:]]) for key, value in obs.items()}
+        if t == 5:  # lane 1 jumps to another episode (its previous one counts as truncated)
+            obs = {key: np.concatenate([value[:1], frame()[key][1:]]) for key, value in obs.items()}
+    return steps
+
+
+@pytest.mark.parametrize("insert_batch_size", [3, 64])
+def test_queued_insertion_stores_what_step_by_step_insertion_stores(extractor, insert_batch_size):
+    """Batched encoding changes when the images are encoded, not what is stored: frames, episode ends, self-imitation."""
+    buffers = {
+        size: LatentCacheReplayBuffer(
+            100, SPACE, ENV.action_space, device="cpu", n_envs=2, augment_offline=False, insert_batch_size=size
+        )
+        for size in (1, insert_batch_size)
+    }
+    encoded = dict.fromkeys(buffers, 0)
+    for size, buffer in buffers.items():
+        buffer.attach_encoder(extractor)
+        encode = buffer.latents
+
+        def counted(key, images, size=size, encode=encode):
+            encoded[size] += len(images)
+            return encode(key, images)
+
+        buffer.latents = counted
+        for step in two_env_steps(11, seed=0):
+            buffer.add(*step)
+    eager, queued = buffers[1], buffers[insert_batch_size]
+    assert len(eager._queue) == 0 and len(queued._queue) == 11 % insert_batch_size
+    assert queued.online_size() == eager.online_size() == 22 and len(queued._queue) == 0  # a read stores the queue
+    assert queued.n_self_imitated == eager.n_self_imitated == 1 and queued.demo_size() == eager.demo_size() == 5
+    for name in ("actions", "rewards", "terminals", "stops", "valid", "pos", "running"):
+        np.testing.assert_array_equal(getattr(queued.online, name), getattr(eager.online, name), err_msg=name)
+    for store in ("online", "demo"):
+        for key, frames in getattr(eager, store).frames.items():
+            np.testing.assert_allclose(getattr(queued, store).frames[key], frames, atol=1e-5, err_msg=f"{store} {key}")
+    # each image is encoded once: 11 next observations per env, and the first observations of the 4 episodes
+    assert encoded[insert_batch_size] == encoded[1] == 2 * 11 + 4
+
+
+def test_queued_steps_survive_errors_and_pickling(extractor, monkeypatch):
+    import pickle
+
+    buffer = make_buffer(extractor, augment_offline=False, insert_batch_size=8)
+    steps = [
+        (
+            {key: value[:1] for key, value in obs.items()},
+            {key: value[:1] for key, value in next_obs.items()},
+            action[:1],
+            reward[:1],
+            done[:1],
+            infos[:1],
+        )
+        for obs, next_obs, action, reward, done, infos in two_env_steps(5, seed=1)
+    ]
+    for step in steps[:3]:
+        buffer.add(*step)
+    bad = ({**steps[3][0], "image": steps[3][0]["image"][:, :32]}, *steps[3][1:])
+    with pytest.raises(ValueError):  # a wrong shape is refused at add, not when the queue is stored
+        buffer.add(*bad)
+    with pytest.raises(ValueError, match="keys"):
+        buffer.add({"image": steps[3][0]["image"]}, *steps[3][1:])
+    assert len(buffer._queue) == 3
+
+    def failing(*args, **kwargs):
+        raise RuntimeError("encoder failure")
+
+    monkeypatch.setattr(buffer, "latents", failing)
+    with pytest.raises(RuntimeError, match="encoder failure"):
+        buffer.online_size()
+    assert len(buffer._queue) == 3  # nothing lost
+    monkeypatch.undo()
+    buffer.add(*steps[3])
+    restored = pickle.loads(pickle.dumps(buffer))  # the pickle holds the stored steps, no queue
+    assert len(restored._queue) == 0 and restored.online_size() == buffer.online_size() == 4
+    np.testing.assert_array_equal(restored.online.frames["image"], buffer.online.frames["image"])
+    restored.add(*steps[4])
+    assert restored.sample(4).observations["image"].shape == (4, 8) and restored.online_size() == 5

@@ -5,6 +5,11 @@ so it is computed once: when the image enters the buffer (``add``) and, for demo
 (``add_demos``). Sampled batches carry ``(B, latent_dim)`` latents under the image keys, which the extractor passes
 through, so a gradient step costs only the MLPs.
 
+Insertion is batched: ``add`` queues the step, and the queued steps are encoded in one pass and stored when
+``insert_batch_size`` of them are waiting or when anything reads the stores (sampling, sizes, the stores' arrays,
+saving), so a reader always sees every step added. One pass over an attempt's frames costs about a third of encoding
+them one step at a time (measured: 2.4 against 0.8 ms per frame, 60 frames, one thread, ``scripts/bench_learner.py``).
+
 Augmentation: DrQ's random shift acts on images, which the buffer no longer has at sample time. Instead each stored
 image gets ``augmented_copies`` latents of independently shifted versions of it (computed once, when it enters the
 buffer) besides the latent of the image itself; a batch that is augmented (``augment_offline`` / ``augment_online``)
@@ -14,6 +19,7 @@ one. ``augmented_copies=0`` with augmentation on is an error, never a silent swi
 
 from __future__ import annotations
 
+import threading
 from dataclasses import replace
 from typing import Any
 
@@ -24,7 +30,7 @@ from stable_baselines3.common.preprocessing import get_obs_shape
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_simplified_q.common.augment import random_shift
-from sb3_simplified_q.common.buffers import DictDemoReplayBuffer, image_keys
+from sb3_simplified_q.common.buffers import DictDemoReplayBuffer, EpisodeStore, image_keys
 from sb3_simplified_q.common.datasets import DemoDataset, validate_dataset
 from sb3_simplified_q.common.extractors import ImageDictExtractor
 
@@ -46,6 +52,8 @@ class LatentCacheReplayBuffer(DictDemoReplayBuffer):
     :param augmented_copies: Latents of randomly shifted copies stored per image, used by augmented batches; needs to
         be positive when ``augment_offline`` or ``augment_online`` is on (ignored, and none stored, when both are off)
     :param encode_batch_size: Images per encoder forward pass when filling the cache
+    :param insert_batch_size: Steps that ``add`` queues before it encodes their images in one pass and stores them
+        (earlier when the stores are read); 1 encodes and stores at every ``add``
     :param kwargs: ``n_steps``, ``gamma``, ``demo_ratio``, ``self_imitation``, ``augment_offline``, ``augment_online``,
         ``demo_buffer_size`` (see ``DictDemoReplayBuffer``)
     """
@@ -62,8 +70,17 @@ class LatentCacheReplayBuffer(DictDemoReplayBuffer):
         *,
         augmented_copies: int = 4,
         encode_batch_size: int = 256,
+        insert_batch_size: int = 64,
         **kwargs: Any,
     ):
+        if insert_batch_size < 1:
+            raise ValueError(f"insert_batch_size must be at least 1, got {insert_batch_size}")
+        #: Steps added and not stored yet: (obs, next_obs, action, reward, done, infos), reshaped per env
+        self._queue: list[tuple[Any, ...]] = []
+        #: Held while the queue is stored or a batch sampled: a read from another thread (an asynchronous learner's)
+        #: never sees a store half-written
+        self._store_lock = threading.RLock()
+        self.insert_batch_size = insert_batch_size
         if not isinstance(observation_space, spaces.Dict):
             raise ValueError(f"LatentCacheReplayBuffer needs a Dict observation space, got {observation_space}")
         self.image_observation_space = observation_space
@@ -123,10 +140,45 @@ class LatentCacheReplayBuffer(DictDemoReplayBuffer):
         self.reset()
 
     def reset(self) -> None:
-        """Empty both stores."""
+        """Empty both stores (and drop the queued steps)."""
+        self._queue = []
         super().reset()
         #: The last next observation's images and latents of each lane (an episode's next step starts from them)
         self._pending: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+
+    # The stores, read only once the queued steps are in them (the parent's methods all go through these two)
+    @property
+    def online(self) -> EpisodeStore:
+        """The online store, with every step added so far."""
+        if self._queue:
+            self._store_queued()
+        return self._online
+
+    @online.setter
+    def online(self, store: EpisodeStore) -> None:
+        self._online = store
+
+    @property
+    def demo(self) -> EpisodeStore:
+        """The demo store, with the self-imitated episodes of every step added so far."""
+        if self._queue:
+            self._store_queued()
+        return self._demo
+
+    @demo.setter
+    def demo(self, store: EpisodeStore) -> None:
+        self._demo = store
+
+    def __getstate__(self) -> dict[str, Any]:
+        if self._queue:  # a pickled buffer (save_replay_buffer) holds latents only
+            self._store_queued()
+        state = self.__dict__.copy()
+        del state["_store_lock"]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._store_lock = threading.RLock()
 
     def latents(self, key: str, images: np.ndarray) -> np.ndarray:
         """
@@ -153,31 +205,75 @@ class LatentCacheReplayBuffer(DictDemoReplayBuffer):
         infos: list[dict[str, Any]],
     ) -> None:
         """
-        Encode the images of one step of each env, then add it as ``DictDemoReplayBuffer.add``. The observation of a
-        step that continues an episode reuses the latents of the previous step's next observation (same images), so
-        each image is encoded once.
+        Queue one step of each env (checked now, encoded and stored with the queue: see the module docstring), then
+        store the queue if it holds ``insert_batch_size`` steps. Stored, each step is as ``DictDemoReplayBuffer.add``
+        stores it, with latents in place of the images; the observation of a step that continues an episode reuses
+        the latents of the previous step's next observation (same images), so each image is encoded once.
         """
-        obs, next_obs = dict(obs), dict(next_obs)
+        if self.encoder is None:
+            raise ValueError("No encoder attached: SimplifiedQ attaches its policy's frozen encoder (attach_encoder)")
+
+        def frames(observation: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+            missing = set(self.image_observation_space.spaces) - set(observation)
+            if missing:
+                raise ValueError(f"Observation without the keys {sorted(missing)} of the buffer's observation space")
+            return {
+                key: np.array(observation[key]).reshape(self.n_envs, *space.shape)  # (a copy: the caller may reuse it)
+                for key, space in self.image_observation_space.spaces.items()
+            }
+
+        step = (frames(obs), frames(next_obs), np.array(action), np.array(reward), np.array(done), list(infos))
+        with self._store_lock:
+            self._queue.append(step)
+            if len(self._queue) >= self.insert_batch_size:
+                self._store_queued()
+
+    def _store_queued(self) -> None:
+        """Encode the images of the queued steps in one pass per key and store the steps in order."""
+        with self._store_lock:
+            steps, self._queue = self._queue, []
+            stored = 0
+            try:
+                for step_latents in self._encode_steps(steps):
+                    current, following, action, reward, done, infos = steps[stored]
+                    obs, next_obs = dict(current), dict(following)
+                    for key, (current_latents, next_latents) in step_latents.items():
+                        obs[key], next_obs[key] = current_latents, next_latents
+                    super().add(obs, next_obs, action, reward, done, infos)
+                    self._pending.update({key: (following[key], latents[1]) for key, latents in step_latents.items()})
+                    stored += 1
+            finally:  # (an error leaves the steps not stored in the queue)
+                self._queue = steps[stored:] + self._queue
+
+    def _encode_steps(self, steps: list[tuple[Any, ...]]) -> list[dict[str, tuple[np.ndarray, np.ndarray]]]:
+        """
+        :return: Per queued step, image key -> the latents of its observation and of its next observation (the
+            observation of a step that continues the previous one's episode reuses that step's next latents)
+        """
+        latents: list[dict[str, tuple[np.ndarray, np.ndarray]]] = [{} for _ in steps]
         for key in self.image_keys:
-            shape = self.image_observation_space[key].shape
-            current = np.asarray(obs[key]).reshape(self.n_envs, *shape)
-            following = np.asarray(next_obs[key]).reshape(self.n_envs, *shape)
-            previous_images, previous_latents = self._pending.get(key, (None, None))
-            reuse = np.array(
-                [
-                    previous_images is not None and np.array_equal(previous_images[lane], current[lane])
-                    for lane in range(self.n_envs)
-                ]
-            )
-            encoded = self.latents(key, np.concatenate([following, current[~reuse]]))
-            next_latents = encoded[: self.n_envs]
-            current_latents = np.empty_like(next_latents)
-            current_latents[~reuse] = encoded[self.n_envs :]
-            if reuse.any():
-                current_latents[reuse] = previous_latents[reuse]  # type: ignore[index]
-            self._pending[key] = (following.copy(), next_latents)
-            obs[key], next_obs[key] = current_latents, next_latents
-        super().add(obs, next_obs, action, reward, done, infos)
+            # the images to encode: each step's next observations, then its observations that no step before gives
+            previous = self._pending.get(key, (None, None))[0]
+            reused, pieces = [], []
+            for current, following, *_ in steps:
+                lanes = range(self.n_envs)
+                reuse = np.array([previous is not None and np.array_equal(previous[i], current[key][i]) for i in lanes])
+                reused.append(reuse)
+                pieces += [following[key], current[key][~reuse]]
+                previous = following[key]
+            encoded = self.latents(key, np.concatenate(pieces))
+            previous_latents, offset = self._pending.get(key, (None, None))[1], 0
+            for index, reuse in enumerate(reused):
+                next_latents = encoded[offset : offset + self.n_envs]
+                offset += self.n_envs
+                current_latents = np.empty_like(next_latents)
+                current_latents[~reuse] = encoded[offset : offset + int((~reuse).sum())]
+                offset += int((~reuse).sum())
+                if reuse.any():
+                    current_latents[reuse] = previous_latents[reuse]  # type: ignore[index]
+                latents[index][key] = (current_latents, next_latents)
+                previous_latents = next_latents
+        return latents
 
     def add_demos(self, dataset: DemoDataset, key_map: dict[str, str | None] | None = None, source: str = "<memory>") -> int:
         """
@@ -207,7 +303,8 @@ class LatentCacheReplayBuffer(DictDemoReplayBuffer):
     def _sample_dict(
         self, batch_size: int, env: VecNormalize | None, offline: bool
     ) -> tuple[dict[str, np.ndarray], np.ndarray, dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
-        obs, actions, next_obs, dones, returns, discounts = super()._sample_dict(batch_size, env, offline)
+        with self._store_lock:
+            obs, actions, next_obs, dones, returns, discounts = super()._sample_dict(batch_size, env, offline)
         augment = self.augment_offline if offline else self.augment_online
         for key in self.image_keys:
             obs[key], next_obs[key] = self._pick(obs[key], augment), self._pick(next_obs[key], augment)
