@@ -246,8 +246,8 @@ def test_queued_insertion_stores_what_step_by_step_insertion_stores(extractor, i
             buffer.add(*step)
     eager, queued = buffers[1], buffers[insert_batch_size]
     assert len(eager._queue) == 0 and len(queued._queue) == 11 % insert_batch_size
-    assert queued.online_size() == eager.online_size() == 22 and len(queued._queue) == 0  # a read stores the queue
-    assert queued.n_self_imitated == eager.n_self_imitated == 1 and queued.demo_size() == eager.demo_size() == 5
+    assert queued.n_self_imitated == eager.n_self_imitated == 1 and len(queued._queue) == 0  # a read stores the queue
+    assert queued.online_size() == eager.online_size() == 22 and queued.demo_size() == eager.demo_size() == 5
     for name in ("actions", "rewards", "terminals", "stops", "valid", "pos", "running"):
         np.testing.assert_array_equal(getattr(queued.online, name), getattr(eager.online, name), err_msg=name)
     for store in ("online", "demo"):

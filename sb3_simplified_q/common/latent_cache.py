@@ -146,7 +146,8 @@ class LatentCacheReplayBuffer(DictDemoReplayBuffer):
         #: The last next observation's images and latents of each lane (an episode's next step starts from them)
         self._pending: dict[str, tuple[np.ndarray, np.ndarray]] = {}
 
-    # The stores, read only once the queued steps are in them (the parent's methods all go through these two)
+    # The stores and the self-imitation count, read only once the queued steps are in them (the parent's methods
+    # all go through these)
     @property
     def online(self) -> EpisodeStore:
         """The online store, with every step added so far."""
@@ -168,6 +169,17 @@ class LatentCacheReplayBuffer(DictDemoReplayBuffer):
     @demo.setter
     def demo(self, store: EpisodeStore) -> None:
         self._demo = store
+
+    @property
+    def n_self_imitated(self) -> int:
+        """Episodes the self-imitation copied to the demo store, of every step added so far."""
+        if self._queue:
+            self._store_queued()
+        return self._n_self_imitated
+
+    @n_self_imitated.setter
+    def n_self_imitated(self, count: int) -> None:
+        self._n_self_imitated = count
 
     def __getstate__(self) -> dict[str, Any]:
         if self._queue:  # a pickled buffer (save_replay_buffer) holds latents only
