@@ -1,9 +1,12 @@
+from copy import deepcopy
+
 import numpy as np
 import pytest
 import torch as th
 from stable_baselines3.common.logger import configure
 
 from sb3_simplified_q import SimplifiedQ
+from sb3_simplified_q.common.optimizers import Bf16CopyAdam
 from sb3_simplified_q.common.regularizers import ntk_gram_penalty
 from sb3_simplified_q.simplified_q import policies
 from sb3_simplified_q.simplified_q.policies import EnsembleLinear, MixedPrecisionSequential, _EnsembleHeads
@@ -232,8 +235,10 @@ def test_train_with_cached_casts_equals_train_without(monkeypatch, scope):
         sq.train(gradient_steps=3, batch_size=sq.batch_size)
         return [p.detach().clone() for p in sq.critic.parameters()]
 
-    reference = model("bf16", cql_alpha=1.0, ntk_coef=0.2)
-    other = model("bf16", cql_alpha=1.0, ntk_coef=0.2)
+    # (an optimiser other than Adam: Bf16CopyAdam writes the bf16 weights itself, and the casts are not used)
+    adamw = dict(optimizer_class=th.optim.AdamW, optimizer_kwargs=dict(weight_decay=0.0))
+    reference = model("bf16", policy_kwargs_override=adamw, cql_alpha=1.0, ntk_coef=0.2)
+    other = model("bf16", policy_kwargs_override=adamw, cql_alpha=1.0, ntk_coef=0.2)
     other.policy.load_state_dict(reference.policy.state_dict())
     fill(reference)
     other.replay_buffer = reference.replay_buffer
@@ -310,3 +315,94 @@ def test_heads_with_gram_equal_heads_plus_gram_penalty(dtype, rows):
     outer = g_q[..., None].to(dtype).float() * weight.to(dtype).float()  # g w^T of the operands in the features' dtype
     th.testing.assert_close(head_grad.float(), outer.to(dtype).float())
     th.testing.assert_close(both.float(), head_grad.float() + gram_grad.float(), **tolerance)
+
+
+def adam_pair(copy_kwargs: dict | None = None) -> tuple:
+    """Two parameters (the first copied, with bf16 gradients) under Bf16CopyAdam, and the same under Adam."""
+    th.manual_seed(0)
+    values = [th.randn(2, 9, 7), th.randn(2, 1, 7)]
+    params = [th.nn.Parameter(v.clone()) for v in values]
+    params[0].grad_dtype = None
+    reference = [th.nn.Parameter(v.clone()) for v in values]
+    kwargs = dict(lr=1e-2, fused=True, **(copy_kwargs or {}))
+    return params, Bf16CopyAdam(params, copied=params[:1], **kwargs), reference, th.optim.Adam(reference, **kwargs)
+
+
+def adam_steps(params, optimizer, reference, reference_optimizer, n_steps: int = 4) -> None:
+    for step in range(n_steps):
+        grads = [th.randn(2, 9, 7).bfloat16(), th.randn(2, 1, 7)]
+        params[0].grad, params[1].grad = grads
+        reference[0].grad, reference[1].grad = grads[0].float(), grads[1]
+        if step == 2:  # a new learning rate reuses the compiled pass
+            for group in optimizer.param_groups + reference_optimizer.param_groups:
+                group["lr"] = 3e-3
+        optimizer.step()
+        reference_optimizer.step()
+
+
+def test_bf16_copy_adam_steps_as_adam_and_writes_the_copy():
+    params, optimizer, reference, reference_optimizer = adam_pair()
+    adam_steps(params, optimizer, reference, reference_optimizer)
+    from sb3_simplified_q.common import optimizers
+
+    assert optimizers._COMPILED_STEP, "the fused pass compiled"
+    # the compiled pass rounds the update otherwise than Adam's kernel: a float32 ulp or so of the parameter per step
+    # (an error in the formula is of the size of the step, 1e-2); the other parameter takes Adam's own step
+    th.testing.assert_close(params[0], reference[0], rtol=1e-6, atol=1e-6)
+    assert th.equal(params[1], reference[1])
+    stamp, copy = params[0].bf16_copy
+    assert copy.dtype == th.bfloat16 and th.equal(copy, params[0].detach().bfloat16())
+    assert stamp == (params[0]._version, params[0].data_ptr()) and not hasattr(params[1], "bf16_copy")
+    # Adam's state dict: the two optimisers load each other's
+    state, reference_state = optimizer.state_dict(), reference_optimizer.state_dict()
+    for index in (0, 1):
+        assert state["state"][index].keys() == reference_state["state"][index].keys()
+        assert float(state["state"][index]["step"]) == float(reference_state["state"][index]["step"]) == 4
+    th.testing.assert_close(state["state"][0]["exp_avg_sq"], reference_state["state"][0]["exp_avg_sq"], rtol=1e-6, atol=0)
+    optimizer.load_state_dict(deepcopy(reference_state))  # (a state dict holds the state's own tensors)
+    with th.no_grad():
+        params[0].copy_(reference[0])
+    assert params[0].bf16_copy[0] != (params[0]._version, params[0].data_ptr())  # the copy is stale: a reader sees it
+    adam_steps(params, optimizer, reference, reference_optimizer, n_steps=2)
+    th.testing.assert_close(params[0], reference[0], rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("case", ["weight_decay", "compilation fails"])
+def test_bf16_copy_adam_falls_back_to_adams_step(monkeypatch, case):
+    """Options the pass does not cover, or no compiler: Adam's own step (bit for bit) and the copy cast after it."""
+    from sb3_simplified_q.common import optimizers
+
+    if case == "compilation fails":
+
+        def failing(*args):
+            raise RuntimeError("no compiler")
+
+        monkeypatch.setattr(optimizers, "_COMPILED_STEP", failing)
+    params, optimizer, reference, reference_optimizer = adam_pair(dict(weight_decay=0.1) if case == "weight_decay" else None)
+    if case == "compilation fails":
+        with pytest.warns(UserWarning, match="could not be compiled"):
+            adam_steps(params, optimizer, reference, reference_optimizer)
+        assert optimizers._COMPILED_STEP is False
+    else:
+        adam_steps(params, optimizer, reference, reference_optimizer)
+    assert all(th.equal(a, b) for a, b in zip(params, reference))
+    assert th.equal(params[0].bf16_copy[1], params[0].detach().bfloat16())
+    with pytest.raises(ValueError, match="copied"):
+        Bf16CopyAdam(params[1:], copied=params[:1])
+
+
+def test_the_critic_reads_the_optimisers_bf16_copy():
+    sq = model("bf16", cql_alpha=1.0, ntk_coef=0.2)
+    assert isinstance(sq.critic.optimizer, Bf16CopyAdam) and isinstance(sq.actor.optimizer, th.optim.Adam)
+    layers = [m for m in sq.critic.modules() if isinstance(m, EnsembleLinear)]
+    assert len(layers) == 2 and all(p is layer.weight for p, layer in zip(sq.critic.optimizer.copied, layers))
+    fill(sq)
+    sq.train(gradient_steps=2, batch_size=sq.batch_size)
+    for layer in layers:
+        copy = layer.weight.bf16_copy[1]
+        assert layer._bf16_weight() is copy and th.equal(copy, layer.weight.detach().bfloat16())
+    sq.policy.load_state_dict(model("bf16").policy.state_dict())  # new weights: cast anew, not the stale copy
+    for layer in layers:
+        assert layer._bf16_weight() is not layer.weight.bf16_copy[1]
+        assert th.equal(layer._bf16_weight(), layer.weight.detach().bfloat16())
+    assert type(model(None).critic.optimizer) is th.optim.Adam  # float32: Adam

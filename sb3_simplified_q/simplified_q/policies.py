@@ -23,6 +23,7 @@ from stable_baselines3.sac.policies import Actor, SACPolicy
 from torch import nn
 
 from sb3_simplified_q.common.extractors import ImageDictExtractor
+from sb3_simplified_q.common.optimizers import Bf16CopyAdam
 from sb3_simplified_q.common.regularizers import add_off_diagonal_gram_gradient, off_diagonal_gram_sums
 
 CRITIC_NORMS = (None, "layer", "batch")
@@ -104,7 +105,13 @@ class EnsembleLinear(nn.Module):
         self._cache_casts = False
 
     def _bf16_weight(self) -> th.Tensor:
-        """The weight in bfloat16: cast anew, or inside ``cached_weight_casts`` once until the scope invalidates it."""
+        """
+        The weight in bfloat16: the copy ``Bf16CopyAdam`` wrote with its last step while the weight is as that step left
+        it; else cast anew, or inside ``cached_weight_casts`` once until the scope invalidates it.
+        """
+        copy = getattr(self.weight, "bf16_copy", None)
+        if copy is not None and copy[0] == (self.weight._version, self.weight.data_ptr()):
+            return copy[1]
         if not self._cache_casts:
             return self.weight.detach().to(th.bfloat16)
         key = (self.weight._version, self.weight.data_ptr())
@@ -206,6 +213,8 @@ class _CpuBf16EnsembleLinear(th.autograd.Function):
                 out = out.relu_()
         ctx.save_for_backward(compute, weight_bf16, out if relu else None)
         ctx.x_dtype = x.dtype
+        # a weight that takes a gradient of any dtype (``grad_dtype`` None: ``Bf16CopyAdam``'s) gets it in bfloat16
+        ctx.weight_grad_dtype = th.bfloat16 if getattr(weight, "grad_dtype", weight.dtype) is None else weight.dtype
         return out
 
     @staticmethod
@@ -223,8 +232,9 @@ class _CpuBf16EnsembleLinear(th.autograd.Function):
         if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
             members = compute.expand(weight_bf16.shape[0], -1, -1) if compute.dim() == 2 else compute
             product = th.bmm(_with_ones(members).mT, grad)  # (n, in + 1, out): [weight; bias] gradients
-            # (each cast to a contiguous float32 tensor: the parameter's .grad takes it without another copy)
-            grad_weight = product[:, :-1].float() if ctx.needs_input_grad[1] else None
+            # (each cast to a contiguous float32 tensor, which the parameter's .grad takes without another copy, or kept
+            # bfloat16 for Bf16CopyAdam)
+            grad_weight = product[:, :-1].to(ctx.weight_grad_dtype) if ctx.needs_input_grad[1] else None
             grad_bias = product[:, -1:].float() if ctx.needs_input_grad[2] else None
         return grad_x, grad_weight, grad_bias, None, None
 
@@ -593,6 +603,17 @@ class SimplifiedQPolicy(SACPolicy):
         super()._build(lr_schedule)
         if not self.use_target_network:
             self.critic_target = None
+        if self.mixed_precision == "bf16" and self.optimizer_class is th.optim.Adam:
+            # the critic's bf16 weights (CPU path) written by the optimiser's step, in its own pass: no cast per update
+            layers = [module for module in self.critic.modules() if isinstance(module, EnsembleLinear)]
+            self.critic.optimizer = Bf16CopyAdam(
+                self.critic.optimizer.param_groups[0]["params"],
+                copied=[layer.weight for layer in layers],
+                lr=lr_schedule(1),  # type: ignore[call-arg]
+                **self.optimizer_kwargs,
+            )
+            for layer in layers:  # their gradients stay bfloat16 (the product's dtype), the step reads them as they are
+                layer.weight.grad_dtype = None
         for module in self.modules():  # frozen image encoders (and so the latent cache's encoding) follow mixed_precision
             if isinstance(module, ImageDictExtractor) and module.frozen:
                 module.autocast_dtype = MIXED_PRECISION[self.mixed_precision]

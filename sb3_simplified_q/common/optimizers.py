@@ -1,0 +1,157 @@
+"""Adam that also writes a bfloat16 copy of some parameters, in the pass of its own step (the CPU bf16 path's casts)."""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Callable, Iterable
+from typing import Any
+
+import torch as th
+from torch import nn
+
+#: The compiled step (``None``: not built yet; ``False``: compilation failed, the unfused step is used)
+_COMPILED_STEP: Any = None
+
+
+def adam_step_with_copy(
+    param: th.Tensor, grad: th.Tensor, exp_avg: th.Tensor, exp_avg_sq: th.Tensor, copy: th.Tensor, scalars: th.Tensor
+) -> None:
+    """
+    One Adam step of a parameter (PyTorch's ``Adam`` without weight decay and amsgrad), then ``copy <- param`` in
+    ``copy``'s dtype; compiled, one pass over the five tensors.
+
+    :param param: The parameter (float32), updated in place
+    :param grad: Its gradient
+    :param exp_avg: First moment, updated in place
+    :param exp_avg_sq: Second moment, updated in place
+    :param copy: The copy (bfloat16), written in place
+    :param scalars: ``[lr / (1 - beta1^t), 1 - beta1, beta2, 1 - beta2, eps, sqrt(1 - beta2^t)]``, each computed in
+        float64 and then rounded (``1 - beta2`` of a float32 ``beta2`` is off by 1e-5), as a float32 tensor: a new step
+        or learning rate reuses the compiled code
+    """
+    step_size, one_minus_beta1, beta2, one_minus_beta2, eps, bias_correction2_sqrt = scalars.unbind()
+    grad = grad.float()
+    exp_avg.lerp_(grad, one_minus_beta1)
+    exp_avg_sq.mul_(beta2).add_(grad * grad * one_minus_beta2)
+    param.sub_(exp_avg / (exp_avg_sq.sqrt() / bias_correction2_sqrt + eps) * step_size)
+    copy.copy_(param)
+
+
+def _compiled_step() -> Callable[..., None] | None:
+    """The compiled ``adam_step_with_copy`` (``None`` where compilation failed: no C++ compiler, say)."""
+    global _COMPILED_STEP
+    if _COMPILED_STEP is None:
+        _COMPILED_STEP = th.compile(adam_step_with_copy, dynamic=True, fullgraph=True)
+    return _COMPILED_STEP or None
+
+
+class Bf16CopyAdam(th.optim.Adam):
+    """
+    ``torch.optim.Adam`` that keeps a bfloat16 copy of the parameters in ``copied`` (on CPU), written by its step in
+    the same compiled pass as the update. The CPU bf16 path of ``EnsembleLinear`` uses the copy as its weight: no cast
+    of the weights per update, a pass over them fewer (measured on the paper's critic, twin 2048x2048: the fused step
+    and the cast 18 ms, the pass 10 ms, one thread). The other parameters, and all of them off CPU or with options the
+    pass does not cover (``amsgrad``, ``weight_decay``, ``maximize``, ``capturable``, ``differentiable``), take Adam's
+    own step; the copies are then cast after it. Where the pass cannot be compiled, it warns once and does the same.
+    The state dict is Adam's.
+
+    A copy is stored on its parameter as ``param.bf16_copy``: ``(stamp, tensor)``, the stamp the parameter's
+    ``(_version, data_ptr())`` right after the step, so that a reader can tell that the parameter changed since
+    (``load_state_dict``, new storage). A change that leaves the version counter as it is (through ``.data``) goes
+    unseen: the reader must not be given such a parameter.
+
+    :param params: Parameters or parameter groups, as ``Adam``'s
+    :param copied: The parameters to keep a copy of (they must be in ``params``)
+    :param kwargs: ``Adam``'s keyword arguments
+    """
+
+    def __init__(self, params: Iterable[Any], copied: Iterable[nn.Parameter] = (), **kwargs: Any):
+        super().__init__(params, **kwargs)
+        self.copied = list(copied)
+        known = {id(p) for group in self.param_groups for p in group["params"]}
+        if any(id(p) not in known for p in self.copied):
+            raise ValueError("Bf16CopyAdam: every parameter in copied must be one of the optimiser's")
+
+    def _covered(self, group: dict[str, Any]) -> bool:
+        """Whether the pass implements the group's options."""
+        flags = ("amsgrad", "maximize", "capturable", "differentiable")
+        return group["weight_decay"] == 0 and not any(group.get(f, False) for f in flags) and not th.is_tensor(group["lr"])
+
+    @th.no_grad()
+    def step(self, closure: Callable[[], float] | None = None) -> float | None:  # type: ignore[override]
+        loss = None
+        if closure is not None:
+            with th.enable_grad():
+                loss = closure()
+        group_of = {id(p): group for group in self.param_groups for p in group["params"]}
+        copied = [p for p in self.copied if p.grad is not None and p.device.type == "cpu"]
+        fused = _compiled_step() if copied else None
+        passed = [p for p in copied if fused is not None and self._covered(group_of[id(p)]) and not p.grad.is_sparse]
+        grads = [p.grad for p in passed]
+        for p in passed:  # Adam's own step skips the parameters without a gradient
+            p.grad = None
+        self._float_gradients(copied)  # (those left to Adam's step)
+        try:
+            super().step()
+        finally:
+            for p, grad in zip(passed, grads):
+                p.grad = grad
+        for index, p in enumerate(passed):
+            try:
+                self._step_with_copy(p, group_of[id(p)], fused)  # type: ignore[arg-type]
+            except Exception as error:  # compilation failed (the first call compiles): Adam's step and a cast from now on
+                global _COMPILED_STEP
+                _COMPILED_STEP = False
+                warnings.warn(f"Bf16CopyAdam: the fused step could not be compiled ({error}); using Adam's step and a cast")
+                self._adam_steps(passed[index:])
+                passed = passed[:index]
+                break
+        for p in copied:
+            if all(p is not q for q in passed):
+                self._store_copy(p, p.detach().to(th.bfloat16))
+        return loss
+
+    @staticmethod
+    def _float_gradients(params: list[nn.Parameter]) -> None:
+        """Float32 gradients for Adam's own step (a copied parameter may hold a bfloat16 one: see ``EnsembleLinear``)."""
+        for p in params:
+            if p.grad is not None and p.grad.dtype != p.dtype:
+                p.grad = p.grad.to(p.dtype)
+
+    def _adam_steps(self, params: list[nn.Parameter]) -> None:
+        """Adam's own step of ``params`` alone (the others' gradients are held back meanwhile)."""
+        self._float_gradients(params)
+        wanted = {id(p) for p in params}
+        held = {}
+        for group in self.param_groups:
+            for p in group["params"]:
+                if id(p) not in wanted and p.grad is not None:
+                    held[id(p)] = (p, p.grad)
+                    p.grad = None
+        try:
+            super().step()
+        finally:
+            for p, grad in held.values():
+                p.grad = grad
+
+    def _step_with_copy(self, param: nn.Parameter, group: dict[str, Any], fused: Callable[..., None]) -> None:
+        state = self.state[param]
+        if len(state) == 0:  # as Adam initialises it (fused: the step count on the parameter's device)
+            state["step"] = th.zeros((), dtype=th.float32, device=param.device)
+            state["exp_avg"] = th.zeros_like(param, memory_format=th.preserve_format)
+            state["exp_avg_sq"] = th.zeros_like(param, memory_format=th.preserve_format)
+        step = float(state["step"]) + 1
+        beta1, beta2 = group["betas"]
+        lr = float(group["lr"])
+        scalars = [lr / (1 - beta1**step), 1 - beta1, beta2, 1 - beta2, group["eps"], (1 - beta2**step) ** 0.5]
+        scalars = th.tensor(scalars, dtype=th.float64).float()
+        # (a new tensor each step: a graph that saved the previous copy keeps it as it was)
+        copy = th.empty_like(param, dtype=th.bfloat16, memory_format=th.contiguous_format)
+        # (the parameter detached: dynamo refuses a tensor whose gradient has another dtype; the storage is the same)
+        fused(param.detach(), param.grad, state["exp_avg"], state["exp_avg_sq"], copy, scalars)
+        state["step"] += 1  # (after the pass: a compilation that fails leaves the count to Adam's step)
+        self._store_copy(param, copy)
+
+    @staticmethod
+    def _store_copy(param: nn.Parameter, copy: th.Tensor) -> None:
+        param.bf16_copy = ((param._version, param.data_ptr()), copy)  # type: ignore[attr-defined]
