@@ -30,9 +30,26 @@ from stable_baselines3.common.preprocessing import get_obs_shape
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_simplified_q.common.augment import random_shift
-from sb3_simplified_q.common.buffers import DictDemoReplayBuffer, EpisodeStore, image_keys
+from sb3_simplified_q.common.buffers import DictDemoReplayBuffer, image_keys
 from sb3_simplified_q.common.datasets import DemoDataset, validate_dataset
 from sb3_simplified_q.common.extractors import ImageDictExtractor
+
+
+class _StoredFirst:
+    """An attribute of ``LatentCacheReplayBuffer`` whose reads first store the queued steps."""
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name = f"_{name}"
+
+    def __get__(self, buffer: Any, owner: type | None = None) -> Any:
+        if buffer is None:
+            return self
+        if buffer._queue:
+            buffer._store_queued()
+        return getattr(buffer, self.name)
+
+    def __set__(self, buffer: Any, value: Any) -> None:
+        setattr(buffer, self.name, value)
 
 
 class LatentCacheReplayBuffer(DictDemoReplayBuffer):
@@ -146,40 +163,11 @@ class LatentCacheReplayBuffer(DictDemoReplayBuffer):
         #: The last next observation's images and latents of each lane (an episode's next step starts from them)
         self._pending: dict[str, tuple[np.ndarray, np.ndarray]] = {}
 
-    # The stores and the self-imitation count, read only once the queued steps are in them (the parent's methods
-    # all go through these)
-    @property
-    def online(self) -> EpisodeStore:
-        """The online store, with every step added so far."""
-        if self._queue:
-            self._store_queued()
-        return self._online
-
-    @online.setter
-    def online(self, store: EpisodeStore) -> None:
-        self._online = store
-
-    @property
-    def demo(self) -> EpisodeStore:
-        """The demo store, with the self-imitated episodes of every step added so far."""
-        if self._queue:
-            self._store_queued()
-        return self._demo
-
-    @demo.setter
-    def demo(self, store: EpisodeStore) -> None:
-        self._demo = store
-
-    @property
-    def n_self_imitated(self) -> int:
-        """Episodes the self-imitation copied to the demo store, of every step added so far."""
-        if self._queue:
-            self._store_queued()
-        return self._n_self_imitated
-
-    @n_self_imitated.setter
-    def n_self_imitated(self, count: int) -> None:
-        self._n_self_imitated = count
+    # The stores and the self-imitation count are read once the queued steps are in them (the parent's methods all go
+    # through these three)
+    online = _StoredFirst()
+    demo = _StoredFirst()
+    n_self_imitated = _StoredFirst()
 
     def __getstate__(self) -> dict[str, Any]:
         if self._queue:  # a pickled buffer (save_replay_buffer) holds latents only
