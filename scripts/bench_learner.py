@@ -10,10 +10,11 @@ Gradient updates per second of the learners, measured in one run so that the rat
 [c] the paper's block: 60 updates at batch 512, actor 64x64 tanh, twin 2048x2048 ReLU critics, frozen encoder + cache;
     end to end (E2E, an encoder each for actor and critic), timed over fewer updates and scaled to 60; a torch profile
     of the bf16 update, its CPU time by op group.
-[d] bf16 autocast vs float32 on the same blocks, fused Adam (our default) vs torch's CPU default (a loop over the
-    parameters) on the paper block; the batched critic ensemble vs a loop over critics; the NTK gram penalty's
-    one-product gradient vs autograd of its pair form; the latent cache's encoding of one frame in float32 and in bf16
-    (``mixed_precision="bf16"``).
+[d] bf16 autocast vs float32 on the same blocks, Bf16CopyAdam (the critic's optimiser under bf16: one compiled pass
+    that steps the weights and writes their bf16 copy) vs Adam's fused step and a cast of the weights, on the paper
+    block; the batched critic ensemble vs a loop over critics; the NTK gram penalty's one-product gradient vs autograd
+    of its pair form; the latent cache's encoding of one frame in float32 and in bf16 (``mixed_precision="bf16"``),
+    alone and per frame in a batch of 60 (an attempt's frames, as the queued insertion encodes them).
 [e] kernels: PyTorch's bf16 tanh vs tanh through float32; a bf16 critic layer + ReLU as baddbmm then relu vs oneDNN's
     fused product; the image encoder in the standard layout vs channels-last.
 
@@ -204,7 +205,16 @@ def best_seconds(run: Callable[[], object], repeats: int, calls: int) -> float:
 PROFILE_GROUPS = {
     "matmul": ("aten::bmm", "aten::baddbmm", "aten::mm", "aten::addmm", "aten::matmul", "mkldnn::_linear_pointwise"),
     "casts": ("aten::copy_", "aten::_to_copy"),
-    "Adam": ("aten::_foreach", "aten::_fused_adam", "aten::lerp", "aten::addcdiv", "aten::addcmul", "aten::sqrt"),
+    # (Bf16CopyAdam's compiled pass is the update's only compiled graph)
+    "Adam": (
+        "aten::_foreach",
+        "aten::_fused_adam",
+        "aten::lerp",
+        "aten::addcdiv",
+        "aten::addcmul",
+        "aten::sqrt",
+        "## Call Compiled",
+    ),
     "cat/stack": ("aten::cat", "aten::stack"),
     "relu": ("aten::relu", "aten::clamp_min", "aten::threshold_backward"),
 }
@@ -283,13 +293,17 @@ def main() -> None:
 
     image_env = BenchEnv(image=True)
 
-    def frozen(batch: int, optimizer_kwargs: dict | None = None, **kwargs) -> SimplifiedQ:
+    def frozen(
+        batch: int, optimizer_kwargs: dict | None = None, optimizer_class: type = th.optim.Adam, **kwargs
+    ) -> SimplifiedQ:
+        policy_kwargs = image_policy_kwargs("frozen", checkpoint, **kwargs)
+        policy_kwargs.update(optimizer_class=optimizer_class, optimizer_kwargs=optimizer_kwargs or {})
         return SimplifiedQ(
             "MultiInputPolicy",
             image_env,
             batch_size=batch,
             buffer_size=5000,
-            policy_kwargs={**image_policy_kwargs("frozen", checkpoint, **kwargs), "optimizer_kwargs": optimizer_kwargs or {}},
+            policy_kwargs=policy_kwargs,
             replay_buffer_class=LatentCacheReplayBuffer,
             seed=0,
             **PAPER,
@@ -326,21 +340,26 @@ def main() -> None:
         models = {
             "frozen-cache": frozen(batch),
             "frozen-cache-bf16": frozen(batch, mixed_precision="bf16"),
-            "frozen-cache-bf16-unfused": frozen(batch, optimizer_kwargs=dict(foreach=False), mixed_precision="bf16"),
+            # Adam's math in Adam's fused kernel, the weights cast to bf16 after each step (AdamW without weight decay:
+            # the policy gives Adam alone the Bf16CopyAdam pass)
+            "frozen-cache-bf16-adam": frozen(
+                batch, optimizer_class=th.optim.AdamW, optimizer_kwargs=dict(weight_decay=0.0), mixed_precision="bf16"
+            ),
             "e2e": SimplifiedQ("MultiInputPolicy", image_env, policy_kwargs=image_policy_kwargs("e2e"), **e2e_kwargs),
             "e2e-bf16": SimplifiedQ(
                 "MultiInputPolicy", image_env, policy_kwargs=image_policy_kwargs("e2e", mixed_precision="bf16"), **e2e_kwargs
             ),
         }
         models = {name: prepared(model, 2000) for name, model in models.items()}
-        n_updates = {"frozen-cache": 60, "frozen-cache-bf16": 60, "frozen-cache-bf16-unfused": 60}
+        n_updates = {"frozen-cache": 60, "frozen-cache-bf16": 60, "frozen-cache-bf16-adam": 60}
         n_updates.update({"e2e": args.e2e_updates, "e2e-bf16": args.e2e_updates})
         times = seconds_per_update(models, n_updates, max(1, rep - 1))
         block = {name: 60 * t for name, t in times.items()}
         print(
             f"[c] paper block, 60 updates at batch {batch}, actor 64x64 tanh, twin critics 2048x2048 ReLU: "
             f"frozen + cache {block['frozen-cache']:.1f} s fp32, {block['frozen-cache-bf16']:.1f} s bf16 "
-            f"(target: 10 s on 1 thread, 6 s on 2), {block['frozen-cache-bf16-unfused']:.1f} s bf16 with the unfused Adam; "
+            f"(target: 10 s on 1 thread, 6 s on 2), {block['frozen-cache-bf16-adam']:.1f} s bf16 with Adam's fused step and "
+            "a cast of the weights (no Bf16CopyAdam); "
             f"E2E {block['e2e']:.0f} s fp32, {block['e2e-bf16']:.0f} s bf16 (scaled from {args.e2e_updates} updates)"
         )
         work = 60 * paper_block_gflop()
@@ -353,7 +372,8 @@ def main() -> None:
         print(
             f"[d] bf16 vs fp32 on the paper block: frozen + cache {block['frozen-cache'] / block['frozen-cache-bf16']:.2f}x "
             f"faster, E2E {block['e2e'] / block['e2e-bf16']:.2f}x faster; "
-            f"fused vs unfused Adam (bf16): {block['frozen-cache-bf16-unfused'] / block['frozen-cache-bf16']:.2f}x faster"
+            f"Bf16CopyAdam vs Adam's fused step and the casts (bf16): "
+            f"{block['frozen-cache-bf16-adam'] / block['frozen-cache-bf16']:.2f}x faster"
         )
         if "c" not in args.skip:
             shares = profile_shares(models["frozen-cache-bf16"], n_updates=5)
