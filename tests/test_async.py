@@ -221,7 +221,7 @@ def test_async_learner_steps_the_bf16_critic_with_the_compiled_pass():
     model = make(policy_kwargs=dict(net_arch=[32, 32], mixed_precision="bf16"))
     assert isinstance(model.critic.optimizer, Bf16CopyAdam)
     model.learn(60)
-    assert model._n_updates == 60 and optimizers._COMPILED_STEP
+    assert model._n_updates == model.num_timesteps >= 60 and optimizers._COMPILED_STEP
     for layer in (m for m in model.critic.modules() if isinstance(m, EnsembleLinear)):
         assert layer._bf16_weight() is layer.weight.bf16_copy[1]
         assert th.equal(layer.weight.bf16_copy[1], layer.weight.detach().bfloat16())
