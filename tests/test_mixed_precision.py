@@ -406,3 +406,25 @@ def test_the_critic_reads_the_optimisers_bf16_copy():
         assert layer._bf16_weight() is not layer.weight.bf16_copy[1]
         assert th.equal(layer._bf16_weight(), layer.weight.detach().bfloat16())
     assert type(model(None).critic.optimizer) is th.optim.Adam  # float32: Adam
+
+
+@pytest.mark.parametrize("head_rows", [3, 64])  # blocks of rows smaller than the batch (with a partial last one), or one
+def test_heads_on_bf16_features_equal_the_float32_product(monkeypatch, head_rows):
+    """On CPU the heads widen bf16 features a block of rows at a time: Q-values and gradients are those of the float32
+    product of the same (bf16-valued) features."""
+    monkeypatch.setattr(policies, "HEAD_ROWS", head_rows)
+    th.manual_seed(0)
+    phis = th.randn(2, 20, 16).bfloat16().requires_grad_(True)
+    weight, bias = th.randn(2, 1, 16, requires_grad=True), th.randn(2, 1, 1, requires_grad=True)
+    g_q = th.randn(2, 20)
+    q, _ = _EnsembleHeads.apply(phis, weight, bias, None)
+    grads = th.autograd.grad(q, (phis, weight, bias), g_q)
+    wide = phis.detach().float().requires_grad_(True)
+    weight_ref, bias_ref = weight.detach().clone().requires_grad_(True), bias.detach().clone().requires_grad_(True)
+    q_ref = (wide @ weight_ref.mT + bias_ref).squeeze(-1)
+    grads_ref = th.autograd.grad(q_ref, (wide, weight_ref, bias_ref), g_q)
+    th.testing.assert_close(q, q_ref, rtol=1e-6, atol=1e-6)
+    outer = g_q[..., None].bfloat16().float() * weight.detach().bfloat16().float()  # g w^T of the bf16 operands
+    th.testing.assert_close(grads[0].float(), outer.bfloat16().float())
+    th.testing.assert_close(grads[1], grads_ref[1], rtol=1e-6, atol=1e-6)
+    th.testing.assert_close(grads[2], grads_ref[2], rtol=1e-6, atol=1e-6)

@@ -263,6 +263,10 @@ def _has_fused_linear() -> bool:
 _HAS_FUSED_LINEAR = _has_fused_linear()
 
 
+#: Rows per block of the heads' product on CPU with bfloat16 features (``_EnsembleHeads``)
+HEAD_ROWS = 64
+
+
 class _EnsembleHeads(th.autograd.Function):
     """
     The critics' linear heads ``q_i = w_i^T phi_i + b_i`` as one batched product in float32, for features in any
@@ -287,15 +291,25 @@ class _EnsembleHeads(th.autograd.Function):
         :param gram_start: First row of the Gram sums (``None``: no sums)
         :return: Q-values ``(n, B)``, float32, and the Gram sums ``(n,)`` (zeros without ``gram_start``)
         """
-        wide = phis.float()
         if gram_start is None:
-            sums, saved = wide.new_zeros(phis.shape[0]), ()
+            sums, saved = weight.new_zeros(phis.shape[0]), ()
             ctx.mark_non_differentiable(sums)
         else:
             sums, saved = off_diagonal_gram_sums(phis[:, gram_start:])
-        ctx.save_for_backward(wide, weight, *saved)
         ctx.phis_dtype, ctx.gram_start = phis.dtype, gram_start
-        return th.baddbmm(bias, wide, weight.mT).squeeze(-1), sums
+        ctx.chunked = phis.dtype != th.float32 and phis.device.type == "cpu"
+        if not ctx.chunked:
+            wide = phis.float()
+            ctx.save_for_backward(wide, weight, *saved)
+            return th.baddbmm(bias, wide, weight.mT).squeeze(-1), sums
+        # CPU, low-precision features: widened a block of rows at a time, each block still in cache for its product
+        # (no float32 copy of the whole: measured 2.6 against 6.1 ms at 2 x 1536 x 2048 in bf16, one thread)
+        ctx.save_for_backward(phis, weight, *saved)
+        q = phis.new_empty(phis.shape[:-1], dtype=th.float32)
+        for start in range(0, phis.shape[1], HEAD_ROWS):
+            rows = slice(start, start + HEAD_ROWS)
+            q[:, rows] = th.baddbmm(bias, phis[:, rows].float(), weight.mT).squeeze(-1)
+        return q, sums
 
     @staticmethod
     def backward(ctx: Any, grad_q: th.Tensor, grad_sums: th.Tensor) -> tuple[th.Tensor | None, ...]:
@@ -306,8 +320,13 @@ class _EnsembleHeads(th.autograd.Function):
             grad_phis = th.bmm(grad.to(ctx.phis_dtype), weight.to(ctx.phis_dtype))
             if gram_saved:
                 add_off_diagonal_gram_gradient(gram_saved, grad_sums, out=grad_phis[:, ctx.gram_start :])
-        if ctx.needs_input_grad[1]:
+        if ctx.needs_input_grad[1] and not ctx.chunked:
             grad_weight = th.bmm(grad.mT, wide)
+        elif ctx.needs_input_grad[1]:  # g^T phi over the same blocks of rows as the forward pass
+            grad_weight = weight.new_zeros(weight.shape)
+            for start in range(0, wide.shape[1], HEAD_ROWS):
+                rows = slice(start, start + HEAD_ROWS)
+                grad_weight.baddbmm_(grad[:, rows].mT, wide[:, rows].float())
         if ctx.needs_input_grad[2]:
             grad_bias = grad.sum(dim=1, keepdim=True)
         return grad_phis, grad_weight, grad_bias, None
