@@ -5,11 +5,14 @@ import pytest
 import torch as th
 
 from sb3_simplified_q.common.regularizers import (
+    _rows_of_a_larger_block,
+    add_off_diagonal_gram_gradient,
     cql_penalty,
     dr3_penalty,
     feature_dot_abs_mean,
     ntk_gram_penalty,
     ntk_penalty,
+    off_diagonal_gram_sums,
     uniform_log_density,
 )
 
@@ -305,3 +308,19 @@ def test_symmetric_off_diagonal_sum_per_leading_index(shape):
     ]
     assert found.shape == (shape[0],)
     np.testing.assert_allclose(found.numpy(), expected, rtol=1e-10)
+
+
+def test_gram_sums_of_a_view_of_rows_equal_those_of_a_copy():
+    """The rows of the critics' features, as the heads pass them (a strided view): one product per member, no copy."""
+    th.manual_seed(0)
+    features = th.randn(2, 12, 8, dtype=th.float64)
+    view = features[:, 5:]  # 7 rows <= 8 columns: the n x n space
+    assert _rows_of_a_larger_block(view) and not _rows_of_a_larger_block(view.contiguous())
+    sums, saved = off_diagonal_gram_sums(view)
+    sums_copy, saved_copy = off_diagonal_gram_sums(view.contiguous())
+    th.testing.assert_close(sums, sums_copy)
+    th.testing.assert_close(saved[1], saved_copy[1])
+    expected = [((view[i] @ view[i].T).fill_diagonal_(0) ** 2).sum() for i in range(2)]
+    th.testing.assert_close(sums, th.stack(expected))
+    grad = add_off_diagonal_gram_gradient(saved, th.tensor([1.0, -2.0], dtype=th.float64))
+    th.testing.assert_close(grad, add_off_diagonal_gram_gradient(saved_copy, th.tensor([1.0, -2.0], dtype=th.float64)))

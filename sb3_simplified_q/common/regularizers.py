@@ -72,16 +72,27 @@ def off_diagonal_gram_sums(z: th.Tensor) -> tuple[th.Tensor, tuple[th.Tensor, ..
     """
     n_rows, dim = z.shape[-2], z.shape[-1]
     wide = th.promote_types(z.dtype, th.float32)  # the sums' dtype: at least float32
-    # (a strided view, as the training step passes, makes the CPU products copy it again, transposed, each time)
-    z = z.contiguous()
     if dim >= n_rows:
-        gram = z @ z.transpose(-1, -2)  # (..., n, n)
+        if _rows_of_a_larger_block(z):
+            # rows of the critics' features (as the heads pass them): one product per member on its own contiguous
+            # block, no copy of the whole view
+            gram = th.stack([z[i] @ z[i].T for i in range(z.shape[0])])  # (members, n, n)
+        else:
+            # (a strided view makes the CPU products copy it again, transposed, each time: one copy here instead)
+            z = z.contiguous()
+            gram = z @ z.transpose(-1, -2)  # (..., n, n)
         gram.diagonal(dim1=-2, dim2=-1).zero_()  # the off-diagonal entries alone: no difference of large sums
         return (gram.to(wide) ** 2).sum(dim=(-1, -2)), (z.to(gram.dtype), gram)
+    z = z.contiguous()
     gram = z.transpose(-1, -2) @ z  # (..., d, d)
     compute = z.to(gram.dtype)  # the product's dtype: bfloat16 under autocast
     squared_norms = (compute.to(wide) ** 2).sum(dim=-1)  # (..., n)
     return (gram.to(wide) ** 2).sum(dim=(-1, -2)) - (squared_norms**2).sum(dim=-1), (compute, gram, squared_norms)
+
+
+def _rows_of_a_larger_block(z: th.Tensor) -> bool:
+    """Whether ``z`` is ``(members, n, d)`` whose every member is a contiguous block of rows, but not ``z`` as a whole."""
+    return z.dim() == 3 and not z.is_contiguous() and z.stride(-1) == 1 and z.stride(-2) == z.shape[-1]
 
 
 def add_off_diagonal_gram_gradient(
