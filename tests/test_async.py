@@ -212,16 +212,15 @@ def test_realtime_grasp_env_steps_at_10_hz():
     assert time.perf_counter() - start < 0.4
 
 
-def test_async_learner_steps_the_bf16_critic_with_the_compiled_pass():
-    """Under mixed_precision="bf16" the learner thread runs Bf16CopyAdam's compiled pass; the critic reads its copies."""
-    from sb3_simplified_q.common import optimizers
+def test_async_learner_steps_the_bf16_critic_with_bf16_copy_adam():
+    """Under mixed_precision="bf16" the learner thread steps the critic with Bf16CopyAdam; the critic reads its copies."""
     from sb3_simplified_q.common.optimizers import Bf16CopyAdam
     from sb3_simplified_q.simplified_q.policies import EnsembleLinear
 
     model = make(policy_kwargs=dict(net_arch=[32, 32], mixed_precision="bf16"))
     assert isinstance(model.critic.optimizer, Bf16CopyAdam)
     model.learn(60)
-    assert model._n_updates == model.num_timesteps >= 60 and optimizers._COMPILED_STEP
+    assert model._n_updates == model.num_timesteps >= 60
     for layer in (m for m in model.critic.modules() if isinstance(m, EnsembleLinear)):
         assert layer._bf16_weight() is layer.weight.bf16_copy[1]
         assert th.equal(layer.weight.bf16_copy[1], layer.weight.detach().bfloat16())

@@ -1,3 +1,4 @@
+import shutil
 from copy import deepcopy
 
 import numpy as np
@@ -340,6 +341,7 @@ def adam_steps(params, optimizer, reference, reference_optimizer, n_steps: int =
         reference_optimizer.step()
 
 
+@pytest.mark.skipif(not any(map(shutil.which, ("g++", "c++"))), reason="torch.compile's CPU code needs a C++ compiler")
 def test_bf16_copy_adam_steps_as_adam_and_writes_the_copy():
     params, optimizer, reference, reference_optimizer = adam_pair()
     adam_steps(params, optimizer, reference, reference_optimizer)
