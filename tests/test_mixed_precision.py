@@ -342,11 +342,12 @@ def adam_steps(params, optimizer, reference, reference_optimizer, n_steps: int =
 
 
 @pytest.mark.skipif(not any(map(shutil.which, ("g++", "c++"))), reason="torch.compile's CPU code needs a C++ compiler")
-def test_bf16_copy_adam_steps_as_adam_and_writes_the_copy():
-    params, optimizer, reference, reference_optimizer = adam_pair()
-    adam_steps(params, optimizer, reference, reference_optimizer)
+def test_bf16_copy_adam_steps_as_adam_and_writes_the_copy(monkeypatch):
     from sb3_simplified_q.common import optimizers
 
+    monkeypatch.setattr(optimizers, "COMPILED_STEP_MIN_NUMEL", 1)  # (the test's parameters are small)
+    params, optimizer, reference, reference_optimizer = adam_pair()
+    adam_steps(params, optimizer, reference, reference_optimizer)
     assert optimizers._COMPILED_STEP, "the fused pass compiled"
     # the compiled pass rounds the update otherwise than Adam's kernel: a float32 ulp or so of the parameter per step
     # (an error in the formula is of the size of the step, 1e-2); the other parameter takes Adam's own step
@@ -369,11 +370,14 @@ def test_bf16_copy_adam_steps_as_adam_and_writes_the_copy():
     th.testing.assert_close(params[0], reference[0], rtol=1e-6, atol=1e-6)
 
 
-@pytest.mark.parametrize("case", ["weight_decay", "compilation fails"])
+@pytest.mark.parametrize("case", ["weight_decay", "compilation fails", "small parameter"])
 def test_bf16_copy_adam_falls_back_to_adams_step(monkeypatch, case):
-    """Options the pass does not cover, or no compiler: Adam's own step (bit for bit) and the copy cast after it."""
+    """Options the pass does not cover, no compiler, or a parameter below COMPILED_STEP_MIN_NUMEL: Adam's own step (bit
+    for bit) and the copy cast after it."""
     from sb3_simplified_q.common import optimizers
 
+    if case != "small parameter":
+        monkeypatch.setattr(optimizers, "COMPILED_STEP_MIN_NUMEL", 1)
     if case == "compilation fails":
 
         def failing(*args):
@@ -408,6 +412,10 @@ def test_the_critic_reads_the_optimisers_bf16_copy():
         assert layer._bf16_weight() is not layer.weight.bf16_copy[1]
         assert th.equal(layer._bf16_weight(), layer.weight.detach().bfloat16())
     assert type(model(None).critic.optimizer) is th.optim.Adam  # float32: Adam
+    # only weights of at least COMPILED_STEP_MIN_NUMEL elements (the compiled pass's) keep bfloat16 gradients
+    wide = [m for m in model("bf16", qf=[1100, 1100]).critic.modules() if isinstance(m, EnsembleLinear)]
+    assert [layer.weight.grad_dtype for layer in wide] == [th.float32, None]
+    assert all(layer.weight.grad_dtype == th.float32 for layer in layers)
 
 
 @pytest.mark.parametrize("head_rows", [3, 64])  # blocks of rows smaller than the batch (with a partial last one), or one

@@ -9,6 +9,10 @@ from typing import Any
 import torch as th
 from torch import nn
 
+#: Parameters smaller than this take Adam's fused step and a cast instead of the compiled pass: a call of the compiled
+#: code costs about 0.2-0.3 ms of its own (measured: the critic's step at width 256, 0.77 against 0.39 ms with Adam's)
+COMPILED_STEP_MIN_NUMEL = 2**20
+
 #: The compiled step (``None``: not built yet; ``False``: compilation failed, the unfused step is used)
 _COMPILED_STEP: Any = None
 
@@ -48,7 +52,8 @@ def _compiled_step() -> Callable[..., None] | None:
 class Bf16CopyAdam(th.optim.Adam):
     """
     ``torch.optim.Adam`` that keeps a bfloat16 copy of the parameters in ``copied`` (on CPU), written by its step in
-    the same compiled pass as the update. The CPU bf16 path of ``EnsembleLinear`` uses the copy as its weight: no cast
+    the same compiled pass as the update (parameters of at least ``COMPILED_STEP_MIN_NUMEL`` elements; smaller ones take
+    Adam's step and a cast). The CPU bf16 path of ``EnsembleLinear`` uses the copy as its weight: no cast
     of the weights per update, a pass over them fewer (measured on the paper's critic, twin 2048x2048: the fused step
     and the cast 18 ms, the pass 10 ms, one thread). The other parameters, and all of them off CPU or with options the
     pass does not cover (``amsgrad``, ``weight_decay``, ``maximize``, ``capturable``, ``differentiable``), take Adam's
@@ -85,8 +90,13 @@ class Bf16CopyAdam(th.optim.Adam):
                 loss = closure()
         group_of = {id(p): group for group in self.param_groups for p in group["params"]}
         copied = [p for p in self.copied if p.grad is not None and p.device.type == "cpu"]
-        fused = _compiled_step() if copied else None
-        passed = [p for p in copied if fused is not None and self._covered(group_of[id(p)]) and not p.grad.is_sparse]
+        eligible = [
+            p
+            for p in copied
+            if p.numel() >= COMPILED_STEP_MIN_NUMEL and self._covered(group_of[id(p)]) and not p.grad.is_sparse
+        ]
+        fused = _compiled_step() if eligible else None
+        passed = eligible if fused is not None else []
         grads = [p.grad for p in passed]
         for p in passed:  # Adam's own step skips the parameters without a gradient
             p.grad = None

@@ -22,6 +22,7 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.sac.policies import Actor, SACPolicy
 from torch import nn
 
+from sb3_simplified_q.common import optimizers
 from sb3_simplified_q.common.extractors import ImageDictExtractor
 from sb3_simplified_q.common.optimizers import Bf16CopyAdam
 from sb3_simplified_q.common.regularizers import add_off_diagonal_gram_gradient, off_diagonal_gram_sums
@@ -631,8 +632,9 @@ class SimplifiedQPolicy(SACPolicy):
                 lr=lr_schedule(1),  # type: ignore[call-arg]
                 **self.optimizer_kwargs,
             )
-            for layer in layers:  # their gradients stay bfloat16 (the product's dtype), the step reads them as they are
-                layer.weight.grad_dtype = None
+            for layer in layers:  # gradients kept bfloat16 (the product's dtype) for the compiled pass, which reads them
+                if layer.weight.numel() >= optimizers.COMPILED_STEP_MIN_NUMEL:
+                    layer.weight.grad_dtype = None
         for module in self.modules():  # frozen image encoders (and so the latent cache's encoding) follow mixed_precision
             if isinstance(module, ImageDictExtractor) and module.frozen:
                 module.autocast_dtype = MIXED_PRECISION[self.mixed_precision]
