@@ -418,11 +418,13 @@ def test_the_critic_reads_the_optimisers_bf16_copy():
     assert all(layer.weight.grad_dtype == th.float32 for layer in layers)
 
 
-@pytest.mark.parametrize("head_rows", [3, 64])  # blocks of rows smaller than the batch (with a partial last one), or one
+@pytest.mark.parametrize("head_rows", [3, 64, None])  # blocks smaller than the batch (a partial last one), one, none
 def test_heads_on_bf16_features_equal_the_float32_product(monkeypatch, head_rows):
     """On CPU the heads widen bf16 features a block of rows at a time: Q-values and gradients are those of the float32
     product of the same (bf16-valued) features."""
-    monkeypatch.setattr(policies, "HEAD_ROWS", head_rows)
+    if head_rows is not None:  # (else the features are below HEAD_ROWS_MIN_NUMEL: one float32 copy)
+        monkeypatch.setattr(policies, "HEAD_ROWS", head_rows)
+        monkeypatch.setattr(policies, "HEAD_ROWS_MIN_NUMEL", 1)
     th.manual_seed(0)
     phis = th.randn(2, 20, 16).bfloat16().requires_grad_(True)
     weight, bias = th.randn(2, 1, 16, requires_grad=True), th.randn(2, 1, 1, requires_grad=True)

@@ -264,8 +264,11 @@ def _has_fused_linear() -> bool:
 _HAS_FUSED_LINEAR = _has_fused_linear()
 
 
-#: Rows per block of the heads' product on CPU with bfloat16 features (``_EnsembleHeads``)
+#: Rows per block of the heads' product on CPU with bfloat16 features (``_EnsembleHeads``), for features of at least
+#: ``HEAD_ROWS_MIN_NUMEL`` elements per member (smaller ones fit in cache as they are, and the blocks' calls would cost
+#: more than they save: at width 256 and 768 rows, 18 calls an update)
 HEAD_ROWS = 64
+HEAD_ROWS_MIN_NUMEL = 2**20
 
 
 class _EnsembleHeads(th.autograd.Function):
@@ -298,7 +301,7 @@ class _EnsembleHeads(th.autograd.Function):
         else:
             sums, saved = off_diagonal_gram_sums(phis[:, gram_start:])
         ctx.phis_dtype, ctx.gram_start = phis.dtype, gram_start
-        ctx.chunked = phis.dtype != th.float32 and phis.device.type == "cpu"
+        ctx.chunked = phis.dtype != th.float32 and phis.device.type == "cpu" and phis[0].numel() >= HEAD_ROWS_MIN_NUMEL
         if not ctx.chunked:
             wide = phis.float()
             ctx.save_for_backward(wide, weight, *saved)
