@@ -54,10 +54,12 @@ class Bf16CopyAdam(th.optim.Adam):
     ``torch.optim.Adam`` that keeps a bfloat16 copy of the parameters in ``copied`` (on CPU), written by its step in
     the same compiled pass as the update (parameters of at least ``COMPILED_STEP_MIN_NUMEL`` elements; smaller ones take
     Adam's step and a cast). The CPU bf16 path of ``EnsembleLinear`` uses the copy as its weight: no cast
-    of the weights per update, a pass over them fewer (measured on the paper's critic, twin 2048x2048: the fused step
-    and the cast 18 ms, the pass 10 ms, one thread). The other parameters, and all of them off CPU or with options the
-    pass does not cover (``amsgrad``, ``weight_decay``, ``maximize``, ``capturable``, ``differentiable``), take Adam's
-    own step; the copies are then cast after it. Where the pass cannot be compiled, it warns once and does the same.
+    of the weights per update, no float32 copy of their gradients (measured on the paper's critic, twin 2048x2048, one
+    thread, by profile: fused Adam and the two casts about 26 ms of an update, the pass and the gradient's copy about
+    12 ms; the block of 60 updates gains 0-6%, ``scripts/bench_learner.py [d]``). The other parameters, and all of
+    them off CPU or with options the pass does not cover (``amsgrad``, ``weight_decay``, ``maximize``, ``capturable``,
+    ``differentiable``), take Adam's own step; the copies are then cast after it. Where the pass cannot be compiled, it
+    warns once and does the same.
     The state dict is Adam's.
 
     A copy is stored on its parameter as ``param.bf16_copy``: ``(stamp, tensor)``, the stamp the parameter's
