@@ -295,3 +295,19 @@ def test_queued_steps_survive_errors_and_pickling(extractor, monkeypatch):
     np.testing.assert_array_equal(restored.online.frames["image"], buffer.online.frames["image"])
     restored.add(*steps[4])
     assert restored.sample(4).observations["image"].shape == (4, 8) and restored.online_size() == 5
+
+
+def test_a_buffer_pickled_before_the_queue_loads(extractor):
+    """A pickle of the buffer from before the batched insertion (stores under their public names, no queue) loads."""
+    import pickle
+
+    buffer = make_buffer(extractor, augment_offline=False)
+    add_online(buffer, episode(6, 0, seed=1))
+    state = buffer.__getstate__()
+    old = {key.lstrip("_") if key in ("_online", "_demo", "_n_self_imitated") else key: value for key, value in state.items()}
+    del old["_queue"], old["insert_batch_size"]
+    restored = LatentCacheReplayBuffer.__new__(LatentCacheReplayBuffer)
+    restored.__setstate__(pickle.loads(pickle.dumps(old)))
+    assert restored.online_size() == 6 and restored.insert_batch_size == 1 and restored.n_self_imitated == 0
+    add_online(restored, episode(4, 100, seed=2))
+    assert restored.online_size() == 10 and restored.sample(4).observations["image"].shape == (4, 8)

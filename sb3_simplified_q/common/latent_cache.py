@@ -177,6 +177,12 @@ class LatentCacheReplayBuffer(DictDemoReplayBuffer):
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
+        # (a buffer pickled before the queue existed holds its stores under their public names)
+        for name in ("online", "demo", "n_self_imitated"):
+            if name in state:
+                state[f"_{name}"] = state.pop(name)
+        state.setdefault("_queue", [])
+        state.setdefault("insert_batch_size", 1)
         self.__dict__.update(state)
         self._store_lock = threading.RLock()
 
