@@ -260,9 +260,8 @@ class LatentCacheReplayBuffer(DictDemoReplayBuffer):
         for key in self.image_keys:
             # the images to encode: each step's next observations, then its observations that no step before gives
             previous = self._pending.get(key, (None, None))[0]
-            reused, pieces = [], []
+            reused, pieces, lanes = [], [], range(self.n_envs)
             for current, following, *_ in steps:
-                lanes = range(self.n_envs)
                 reuse = np.array([previous is not None and np.array_equal(previous[i], current[key][i]) for i in lanes])
                 reused.append(reuse)
                 pieces += [following[key], current[key][~reuse]]
@@ -272,9 +271,9 @@ class LatentCacheReplayBuffer(DictDemoReplayBuffer):
             for index, reuse in enumerate(reused):
                 next_latents = encoded[offset : offset + self.n_envs]
                 offset += self.n_envs
-                current_latents = np.empty_like(next_latents)
-                current_latents[~reuse] = encoded[offset : offset + int((~reuse).sum())]
-                offset += int((~reuse).sum())
+                current_latents, n_fresh = np.empty_like(next_latents), int((~reuse).sum())
+                current_latents[~reuse] = encoded[offset : offset + n_fresh]
+                offset += n_fresh
                 if reuse.any():
                     current_latents[reuse] = previous_latents[reuse]  # type: ignore[index]
                 latents[index][key] = (current_latents, next_latents)

@@ -78,6 +78,9 @@ class Bf16CopyAdam(th.optim.Adam):
         known = {id(p) for group in self.param_groups for p in group["params"]}
         if any(id(p) not in known for p in self.copied):
             raise ValueError("Bf16CopyAdam: every parameter in copied must be one of the optimiser's")
+        for p in self.copied:  # the pass reads bfloat16 gradients as they are (see EnsembleLinear's CPU bf16 backward)
+            if p.numel() >= COMPILED_STEP_MIN_NUMEL:
+                p.grad_dtype = None
 
     def _covered(self, group: dict[str, Any]) -> bool:
         """Whether the pass implements the group's options."""
@@ -99,15 +102,10 @@ class Bf16CopyAdam(th.optim.Adam):
         ]
         fused = _compiled_step() if eligible else None
         passed = eligible if fused is not None else []
-        grads = [p.grad for p in passed]
-        for p in passed:  # Adam's own step skips the parameters without a gradient
-            p.grad = None
-        self._float_gradients(copied)  # (those left to Adam's step)
-        try:
-            super().step()
-        finally:
-            for p, grad in zip(passed, grads):
-                p.grad = grad
+        through_pass = {id(p) for p in passed}
+        self._adam_steps(
+            [p for group in self.param_groups for p in group["params"] if p.grad is not None and id(p) not in through_pass]
+        )
         for index, p in enumerate(passed):
             try:
                 self._step_with_copy(p, group_of[id(p)], fused)  # type: ignore[arg-type]
@@ -116,34 +114,29 @@ class Bf16CopyAdam(th.optim.Adam):
                 _COMPILED_STEP = False
                 warnings.warn(f"Bf16CopyAdam: the fused step could not be compiled ({error}); using Adam's step and a cast")
                 self._adam_steps(passed[index:])
-                passed = passed[:index]
+                through_pass = {id(p) for p in passed[:index]}
                 break
         for p in copied:
-            if all(p is not q for q in passed):
+            if id(p) not in through_pass:
                 self._store_copy(p, p.detach().to(th.bfloat16))
         return loss
 
-    @staticmethod
-    def _float_gradients(params: list[nn.Parameter]) -> None:
-        """Float32 gradients for Adam's own step (a copied parameter may hold a bfloat16 one: see ``EnsembleLinear``)."""
+    def _adam_steps(self, params: list[nn.Parameter]) -> None:
+        """
+        Adam's own step of ``params`` alone, with float32 gradients (a copied parameter may hold a bfloat16 one: see
+        ``EnsembleLinear``); the other parameters' gradients are held back meanwhile.
+        """
         for p in params:
             if p.grad is not None and p.grad.dtype != p.dtype:
                 p.grad = p.grad.to(p.dtype)
-
-    def _adam_steps(self, params: list[nn.Parameter]) -> None:
-        """Adam's own step of ``params`` alone (the others' gradients are held back meanwhile)."""
-        self._float_gradients(params)
         wanted = {id(p) for p in params}
-        held = {}
-        for group in self.param_groups:
-            for p in group["params"]:
-                if id(p) not in wanted and p.grad is not None:
-                    held[id(p)] = (p, p.grad)
-                    p.grad = None
+        held = [(p, p.grad) for group in self.param_groups for p in group["params"] if id(p) not in wanted]
+        for p, _ in held:
+            p.grad = None
         try:
             super().step()
         finally:
-            for p, grad in held.values():
+            for p, grad in held:
                 p.grad = grad
 
     def _step_with_copy(self, param: nn.Parameter, group: dict[str, Any], fused: Callable[..., None]) -> None:
@@ -166,4 +159,19 @@ class Bf16CopyAdam(th.optim.Adam):
 
     @staticmethod
     def _store_copy(param: nn.Parameter, copy: th.Tensor) -> None:
-        param.bf16_copy = ((param._version, param.data_ptr()), copy)  # type: ignore[attr-defined]
+        param.bf16_copy = (_stamp(param), copy)  # type: ignore[attr-defined]
+
+
+def _stamp(param: th.Tensor) -> tuple[int, int]:
+    """What tells a parameter's later changes apart (``load_state_dict``, new storage): its version and storage."""
+    return param._version, param.data_ptr()
+
+
+def fresh_bf16_copy(param: th.Tensor) -> th.Tensor | None:
+    """
+    :param param: A parameter
+    :return: The bfloat16 copy ``Bf16CopyAdam`` wrote with its last step, while the parameter is as that step left it
+        (else ``None``)
+    """
+    copy = getattr(param, "bf16_copy", None)
+    return copy[1] if copy is not None and copy[0] == _stamp(param) else None

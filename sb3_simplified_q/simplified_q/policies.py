@@ -22,9 +22,8 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.sac.policies import Actor, SACPolicy
 from torch import nn
 
-from sb3_simplified_q.common import optimizers
 from sb3_simplified_q.common.extractors import ImageDictExtractor
-from sb3_simplified_q.common.optimizers import Bf16CopyAdam
+from sb3_simplified_q.common.optimizers import Bf16CopyAdam, fresh_bf16_copy
 from sb3_simplified_q.common.regularizers import add_off_diagonal_gram_gradient, off_diagonal_gram_sums
 
 CRITIC_NORMS = (None, "layer", "batch")
@@ -110,9 +109,9 @@ class EnsembleLinear(nn.Module):
         The weight in bfloat16: the copy ``Bf16CopyAdam`` wrote with its last step while the weight is as that step left
         it; else cast anew, or inside ``cached_weight_casts`` once until the scope invalidates it.
         """
-        copy = getattr(self.weight, "bf16_copy", None)
-        if copy is not None and copy[0] == (self.weight._version, self.weight.data_ptr()):
-            return copy[1]
+        copy = fresh_bf16_copy(self.weight)
+        if copy is not None:
+            return copy
         if not self._cache_casts:
             return self.weight.detach().to(th.bfloat16)
         key = (self.weight._version, self.weight.data_ptr())
@@ -271,6 +270,11 @@ HEAD_ROWS = 64
 HEAD_ROWS_MIN_NUMEL = 2**20
 
 
+def _head_row_blocks(n_rows: int) -> Iterator[slice]:
+    """The blocks of ``HEAD_ROWS`` rows of the heads' product (the last one may be shorter)."""
+    return (slice(start, start + HEAD_ROWS) for start in range(0, n_rows, HEAD_ROWS))
+
+
 class _EnsembleHeads(th.autograd.Function):
     """
     The critics' linear heads ``q_i = w_i^T phi_i + b_i`` as one batched product in float32, for features in any
@@ -310,8 +314,7 @@ class _EnsembleHeads(th.autograd.Function):
         # (no float32 copy of the whole: measured 2.6 against 6.1 ms at 2 x 1536 x 2048 in bf16, one thread)
         ctx.save_for_backward(phis, weight, *saved)
         q = phis.new_empty(phis.shape[:-1], dtype=th.float32)
-        for start in range(0, phis.shape[1], HEAD_ROWS):
-            rows = slice(start, start + HEAD_ROWS)
+        for rows in _head_row_blocks(phis.shape[1]):
             q[:, rows] = th.baddbmm(bias, phis[:, rows].float(), weight.mT).squeeze(-1)
         return q, sums
 
@@ -328,8 +331,7 @@ class _EnsembleHeads(th.autograd.Function):
             grad_weight = th.bmm(grad.mT, wide)
         elif ctx.needs_input_grad[1]:  # g^T phi over the same blocks of rows as the forward pass
             grad_weight = weight.new_zeros(weight.shape)
-            for start in range(0, wide.shape[1], HEAD_ROWS):
-                rows = slice(start, start + HEAD_ROWS)
+            for rows in _head_row_blocks(wide.shape[1]):
                 grad_weight.baddbmm_(grad[:, rows].mT, wide[:, rows].float())
         if ctx.needs_input_grad[2]:
             grad_bias = grad.sum(dim=1, keepdim=True)
@@ -635,9 +637,6 @@ class SimplifiedQPolicy(SACPolicy):
                 lr=lr_schedule(1),  # type: ignore[call-arg]
                 **self.optimizer_kwargs,
             )
-            for layer in layers:  # gradients kept bfloat16 (the product's dtype) for the compiled pass, which reads them
-                if layer.weight.numel() >= optimizers.COMPILED_STEP_MIN_NUMEL:
-                    layer.weight.grad_dtype = None
         for module in self.modules():  # frozen image encoders (and so the latent cache's encoding) follow mixed_precision
             if isinstance(module, ImageDictExtractor) and module.frozen:
                 module.autocast_dtype = MIXED_PRECISION[self.mixed_precision]
