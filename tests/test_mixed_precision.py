@@ -289,22 +289,36 @@ def test_cpu_bf16_linear_relu_equals_linear_then_relu(shared, width, fused_kerne
         assert th.equal(a, b)
 
 
-@pytest.mark.parametrize("dtype", [th.float32, th.bfloat16])
+HAS_COMPILER = any(map(shutil.which, ("g++", "c++")))
+needs_compiler = pytest.mark.skipif(not HAS_COMPILER, reason="torch.compile's CPU code needs a C++ compiler")
+#: The heads' two paths: a float32 copy of the features, or (bf16 features on CPU) the compiled kernels
+HEAD_PATHS = ["copy", pytest.param("compiled", marks=needs_compiler)]
+
+
+def heads_path(monkeypatch, path: str) -> None:
+    """Make the heads take ``path`` whatever the features' size (the tests' features are small)."""
+    monkeypatch.setattr(policies, "COMPILED_HEADS_MIN_NUMEL", 1 if path == "compiled" else 2**62)
+
+
+@pytest.mark.parametrize(
+    "dtype, path", [(th.float32, "copy"), (th.bfloat16, "copy"), pytest.param(th.bfloat16, "compiled", marks=needs_compiler)]
+)
 @pytest.mark.parametrize("rows", [6, 40])  # the n x n and the d x d space of the Gram sums (d = 16)
-def test_heads_with_gram_equal_heads_plus_gram_penalty(dtype, rows):
+def test_heads_with_gram_equal_heads_plus_gram_penalty(dtype, path, rows, monkeypatch):
     """The heads' node with the Gram sums of the rows from gram_start on gives the Q-values of the heads, the sums of
     ntk_gram_penalty, and the gradients of both terms as two separate functions."""
+    heads_path(monkeypatch, path)
     th.manual_seed(0)
     phis = th.randn(2, 10 + rows, 16).to(dtype).requires_grad_(True)
     weight, bias = th.randn(2, 1, 16), th.randn(2, 1, 1)
     g_q, g_sums = th.randn(2, 10 + rows), th.tensor([0.7, -1.3])
 
-    q, sums = _EnsembleHeads.apply(phis, weight, bias, 10)
+    q, sums, _ = _EnsembleHeads.apply(phis, weight, bias, 10)
     (head_grad,) = th.autograd.grad(q, phis, g_q, retain_graph=True)
     (gram_grad,) = th.autograd.grad(sums, phis, g_sums, retain_graph=True)
     (both,) = th.autograd.grad((q, sums), phis, (g_q, g_sums))
 
-    q_ref, _ = _EnsembleHeads.apply(phis, weight, bias, None)
+    q_ref, _, _ = _EnsembleHeads.apply(phis, weight, bias, None)
     th.testing.assert_close(q, q_ref, rtol=0, atol=0)
     reference = phis.detach().float().requires_grad_(True)
     per_critic = th.stack([ntk_gram_penalty(reference[i, 10:]) * rows**2 for i in range(2)])
@@ -313,9 +327,100 @@ def test_heads_with_gram_equal_heads_plus_gram_penalty(dtype, rows):
     tolerance = dict(rtol=3e-2, atol=3e-2 * reference.grad.abs().max().item()) if dtype == th.bfloat16 else {}
     th.testing.assert_close(gram_grad.float(), reference.grad, **tolerance)
     assert th.all(gram_grad[:, :10] == 0)  # the rows before gram_start get none of it
-    outer = g_q[..., None].to(dtype).float() * weight.to(dtype).float()  # g w^T of the operands in the features' dtype
-    th.testing.assert_close(head_grad.float(), outer.to(dtype).float())
+    # g w^T, rounded to the features' dtype (the compiled kernel multiplies in float32, the copy's product in theirs)
+    outer = g_q[..., None] * weight
+    rounding = dict(rtol=1e-2, atol=1e-2 * outer.abs().max().item()) if dtype == th.bfloat16 else {}
+    th.testing.assert_close(head_grad.float(), outer, **rounding)
     th.testing.assert_close(both.float(), head_grad.float() + gram_grad.float(), **tolerance)
+
+
+@pytest.mark.parametrize("path", HEAD_PATHS)
+@pytest.mark.parametrize("gram_start", [None, 8])
+def test_heads_with_relu_mask_and_the_features_own_gradient(path, gram_start, monkeypatch):
+    """The features the heads return take their own gradient (a DR3 term, say) into the heads' backward, and with
+    relu_mask the mask of the ReLU that made them applies to the sum of all of it: what autograd of relu then the
+    heads, the Gram sums and the term gives."""
+    heads_path(monkeypatch, path)
+    th.manual_seed(0)
+    pre = th.randn(2, 20, 16).bfloat16()
+    weight, bias = th.randn(2, 1, 16), th.randn(2, 1, 1)
+    g_q, g_sums = th.randn(2, 20), th.tensor([0.7, -1.3])
+
+    def grad_of_pre(fused: bool) -> th.Tensor:
+        inputs = pre.clone().requires_grad_(True)
+        phis = inputs.relu()
+        if fused:  # the mask left to the heads: they take the ReLU's output, not its graph
+            phis = phis.detach().requires_grad_(True)
+        q, sums, features = _EnsembleHeads.apply(phis, weight, bias, gram_start, fused)
+        loss = (q * g_q).sum() + (sums * g_sums).sum() + (features.float() ** 2).sum()
+        (grad,) = th.autograd.grad(loss, phis)
+        return grad if fused else th.autograd.grad(phis, inputs, grad)[0]
+
+    found, expected = grad_of_pre(True), grad_of_pre(False)
+    assert th.all(found[pre <= 0] == 0) and (pre <= 0).float().mean() > 0.3  # the mask is applied
+    th.testing.assert_close(found.float(), expected.float(), rtol=2e-2, atol=2e-2 * expected.abs().max().item())
+
+
+@pytest.mark.parametrize("path", HEAD_PATHS)
+def test_heads_on_bf16_features_equal_the_float32_product(monkeypatch, path):
+    """On CPU the heads on bf16 features give the Q-values and gradients of the float32 product of the same
+    (bf16-valued) features."""
+    heads_path(monkeypatch, path)
+    th.manual_seed(0)
+    phis = th.randn(2, 20, 16).bfloat16().requires_grad_(True)
+    weight, bias = th.randn(2, 1, 16, requires_grad=True), th.randn(2, 1, 1, requires_grad=True)
+    g_q = th.randn(2, 20)
+    q, _, _ = _EnsembleHeads.apply(phis, weight, bias, None)
+    grads = th.autograd.grad(q, (phis, weight, bias), g_q)
+    wide = phis.detach().float().requires_grad_(True)
+    weight_ref, bias_ref = weight.detach().clone().requires_grad_(True), bias.detach().clone().requires_grad_(True)
+    q_ref = (wide @ weight_ref.mT + bias_ref).squeeze(-1)
+    grads_ref = th.autograd.grad(q_ref, (wide, weight_ref, bias_ref), g_q)
+    th.testing.assert_close(q, q_ref, rtol=1e-6, atol=1e-6)
+    th.testing.assert_close(grads[0].float(), grads_ref[0], rtol=1e-2, atol=1e-2 * grads_ref[0].abs().max().item())
+    th.testing.assert_close(grads[1], grads_ref[1], rtol=1e-6, atol=1e-6)
+    th.testing.assert_close(grads[2], grads_ref[2], rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("n_members", [2, 3])
+@pytest.mark.parametrize("dim", [12, 1100])  # below and above PADDED_WEIGHT_GRAD_MIN_WIDTH
+def test_weight_and_bias_products(n_members, dim):
+    """x^T g and 1^T g of each member, and for twin members of wide inputs a weight gradient in one contiguous block
+    (which the parameter's .grad takes without a copy)."""
+    th.manual_seed(0)
+    x, g = th.randn(n_members, 30, dim).bfloat16(), th.randn(n_members, 30, 9).bfloat16()
+    weight, bias = policies._weight_and_bias_products(x, g)
+    th.testing.assert_close(weight.float(), x.float().mT @ g.float(), rtol=1e-2, atol=1e-1)
+    th.testing.assert_close(bias.float(), g.float().sum(dim=1, keepdim=True), rtol=1e-2, atol=1e-1)
+    assert weight.shape == (n_members, dim, 9) and bias.shape == (n_members, 1, 9)
+    assert weight.is_contiguous() == (n_members == 2 and dim >= policies.PADDED_WEIGHT_GRAD_MIN_WIDTH)
+
+
+@pytest.mark.parametrize("path", HEAD_PATHS)
+@pytest.mark.parametrize("ntk", [True, False])
+def test_critic_gradients_with_the_mask_in_the_heads(path, ntk, monkeypatch):
+    """Whether the heads apply the last ReLU's mask (compiled path: the layer leaves it out) or the layer does (copy
+    path), the bf16 critic's parameter gradients are those of the same critic written out in float32; a DR3-like term
+    on the features the critic returns joins them."""
+    heads_path(monkeypatch, path)
+    th.manual_seed(0)
+    critic = model("bf16", qf=[32, 32]).critic
+    embedding, actions = th.randn(24, 3), th.rand(24, 1) * 2 - 1
+    gram_start = 8 if ntk else None
+    q, phis, sums = critic.q_features_and_gram(embedding, actions, gram_start)
+    (q.square().sum() + sums.sum() + phis.float().square().sum() * 0.1).backward()
+    found = [p.grad.float() for p in critic.parameters()]
+
+    params = [p.detach().clone().requires_grad_(True) for p in critic.parameters()]
+    (w1, b1, w2, b2, hw0, hb0, hw1, hb1) = params  # trunk layers, then the two heads
+    h = th.relu(th.relu(th.cat([embedding, actions], dim=1) @ w1 + b1) @ w2 + b2)  # (2, 24, 32)
+    q_ref = th.stack([(h[0] @ hw0.T + hb0).squeeze(-1), (h[1] @ hw1.T + hb1).squeeze(-1)])
+    loss = q_ref.square().sum() + h.square().sum() * 0.1
+    if ntk:
+        loss = loss + sum(ntk_gram_penalty(h[i, gram_start:]) * (24 - gram_start) ** 2 for i in range(2))
+    loss.backward()
+    for a, b in zip(found, (p.grad for p in params)):
+        th.testing.assert_close(a, b, rtol=5e-2, atol=5e-2 * b.abs().max().item())
 
 
 def adam_pair(copy_kwargs: dict | None = None) -> tuple:
@@ -341,14 +446,14 @@ def adam_steps(params, optimizer, reference, reference_optimizer, n_steps: int =
         reference_optimizer.step()
 
 
-@pytest.mark.skipif(not any(map(shutil.which, ("g++", "c++"))), reason="torch.compile's CPU code needs a C++ compiler")
+@needs_compiler
 def test_bf16_copy_adam_steps_as_adam_and_writes_the_copy(monkeypatch):
     from sb3_simplified_q.common import optimizers
 
     monkeypatch.setattr(optimizers, "COMPILED_STEP_MIN_NUMEL", 1)  # (the test's parameters are small)
     params, optimizer, reference, reference_optimizer = adam_pair()
     adam_steps(params, optimizer, reference, reference_optimizer)
-    assert optimizers._COMPILED_STEP, "the fused pass compiled"
+    assert optimizers.ADAM_STEP_WITH_COPY.available, "the fused pass compiled"
     # the compiled pass rounds the update otherwise than Adam's kernel: a float32 ulp or so of the parameter per step
     # (an error in the formula is of the size of the step, 1e-2); the other parameter takes Adam's own step
     th.testing.assert_close(params[0], reference[0], rtol=1e-6, atol=1e-6)
@@ -383,12 +488,12 @@ def test_bf16_copy_adam_falls_back_to_adams_step(monkeypatch, case):
         def failing(*args):
             raise RuntimeError("no compiler")
 
-        monkeypatch.setattr(optimizers, "_COMPILED_STEP", failing)
+        monkeypatch.setattr(optimizers.ADAM_STEP_WITH_COPY, "_compiled", failing)
     params, optimizer, reference, reference_optimizer = adam_pair(dict(weight_decay=0.1) if case == "weight_decay" else None)
     if case == "compilation fails":
         with pytest.warns(UserWarning, match="could not be compiled"):
             adam_steps(params, optimizer, reference, reference_optimizer)
-        assert optimizers._COMPILED_STEP is False
+        assert not optimizers.ADAM_STEP_WITH_COPY.available
     else:
         adam_steps(params, optimizer, reference, reference_optimizer)
     assert all(th.equal(a, b) for a, b in zip(params, reference))
@@ -416,27 +521,3 @@ def test_the_critic_reads_the_optimisers_bf16_copy():
     wide = [m for m in model("bf16", qf=[1100, 1100]).critic.modules() if isinstance(m, EnsembleLinear)]
     assert [layer.weight.grad_dtype for layer in wide] == [th.float32, None]
     assert all(layer.weight.grad_dtype == th.float32 for layer in layers)
-
-
-@pytest.mark.parametrize("head_rows", [3, 64, None])  # blocks smaller than the batch (a partial last one), one, none
-def test_heads_on_bf16_features_equal_the_float32_product(monkeypatch, head_rows):
-    """On CPU the heads widen bf16 features a block of rows at a time: Q-values and gradients are those of the float32
-    product of the same (bf16-valued) features."""
-    if head_rows is not None:  # (else the features are below HEAD_ROWS_MIN_NUMEL: one float32 copy)
-        monkeypatch.setattr(policies, "HEAD_ROWS", head_rows)
-        monkeypatch.setattr(policies, "HEAD_ROWS_MIN_NUMEL", 1)
-    th.manual_seed(0)
-    phis = th.randn(2, 20, 16).bfloat16().requires_grad_(True)
-    weight, bias = th.randn(2, 1, 16, requires_grad=True), th.randn(2, 1, 1, requires_grad=True)
-    g_q = th.randn(2, 20)
-    q, _ = _EnsembleHeads.apply(phis, weight, bias, None)
-    grads = th.autograd.grad(q, (phis, weight, bias), g_q)
-    wide = phis.detach().float().requires_grad_(True)
-    weight_ref, bias_ref = weight.detach().clone().requires_grad_(True), bias.detach().clone().requires_grad_(True)
-    q_ref = (wide @ weight_ref.mT + bias_ref).squeeze(-1)
-    grads_ref = th.autograd.grad(q_ref, (wide, weight_ref, bias_ref), g_q)
-    th.testing.assert_close(q, q_ref, rtol=1e-6, atol=1e-6)
-    outer = g_q[..., None].bfloat16().float() * weight.detach().bfloat16().float()  # g w^T of the bf16 operands
-    th.testing.assert_close(grads[0].float(), outer.bfloat16().float())
-    th.testing.assert_close(grads[1], grads_ref[1], rtol=1e-6, atol=1e-6)
-    th.testing.assert_close(grads[2], grads_ref[2], rtol=1e-6, atol=1e-6)

@@ -2,19 +2,17 @@
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Callable, Iterable
 from typing import Any
 
 import torch as th
 from torch import nn
 
+from sb3_simplified_q.common.compiled import CompiledFunction
+
 #: Parameters smaller than this take Adam's fused step and a cast instead of the compiled pass: a call of the compiled
 #: code costs about 0.2-0.3 ms of its own (measured: the critic's step at width 256, 0.77 against 0.39 ms with Adam's)
 COMPILED_STEP_MIN_NUMEL = 2**20
-
-#: The compiled step (``None``: not built yet; ``False``: compilation failed, the unfused step is used)
-_COMPILED_STEP: Any = None
 
 
 def adam_step_with_copy(
@@ -41,12 +39,8 @@ def adam_step_with_copy(
     copy.copy_(param)
 
 
-def _compiled_step() -> Callable[..., None] | None:
-    """The compiled ``adam_step_with_copy`` (``None`` where compilation failed: no C++ compiler, say)."""
-    global _COMPILED_STEP
-    if _COMPILED_STEP is None:
-        _COMPILED_STEP = th.compile(adam_step_with_copy, dynamic=True, fullgraph=True)
-    return _COMPILED_STEP or None
+#: The compiled step (it changes its inputs: where it fails, ``Bf16CopyAdam`` takes Adam's step and a cast instead)
+ADAM_STEP_WITH_COPY = CompiledFunction(adam_step_with_copy, "Bf16CopyAdam's fused step")
 
 
 class Bf16CopyAdam(th.optim.Adam):
@@ -100,7 +94,7 @@ class Bf16CopyAdam(th.optim.Adam):
             for p in copied
             if p.numel() >= COMPILED_STEP_MIN_NUMEL and self._covered(group_of[id(p)]) and not p.grad.is_sparse
         ]
-        fused = _compiled_step() if eligible else None
+        fused = ADAM_STEP_WITH_COPY.compiled if eligible else None
         passed = eligible if fused is not None else []
         through_pass = {id(p) for p in passed}
         self._adam_steps(
@@ -110,9 +104,7 @@ class Bf16CopyAdam(th.optim.Adam):
             try:
                 self._step_with_copy(p, group_of[id(p)], fused)  # type: ignore[arg-type]
             except Exception as error:  # compilation failed (the first call compiles): Adam's step and a cast from now on
-                global _COMPILED_STEP
-                _COMPILED_STEP = False
-                warnings.warn(f"Bf16CopyAdam: the fused step could not be compiled ({error}); using Adam's step and a cast")
+                ADAM_STEP_WITH_COPY.disable(error, instead="using Adam's step and a cast")
                 self._adam_steps(passed[index:])
                 through_pass = {id(p) for p in passed[:index]}
                 break

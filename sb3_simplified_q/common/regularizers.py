@@ -95,6 +95,20 @@ def _rows_of_a_larger_block(z: th.Tensor) -> bool:
     return z.dim() == 3 and not z.is_contiguous() and z.stride(-1) == 1 and z.stride(-2) == z.shape[-1]
 
 
+def off_diagonal_gram_product(saved: tuple[th.Tensor, ...]) -> th.Tensor:
+    """
+    The gradient of ``off_diagonal_gram_sums`` over 4, per leading index: ``(G - diag(G)) z``, or ``z M - |z_i|^2 z_i``
+    in the ``d x d`` space; one matrix product, in the products' dtype (its own rounding is of the same size).
+
+    :param saved: The saved tensors of ``off_diagonal_gram_sums``
+    :return: A tensor of ``z``'s shape
+    """
+    compute, gram, *rest = saved
+    if not rest:  # G without its diagonal
+        return gram @ compute
+    return (compute @ gram).addcmul_(compute, rest[0].unsqueeze(-1).to(compute.dtype), value=-1)
+
+
 def add_off_diagonal_gram_gradient(
     saved: tuple[th.Tensor, ...], grad_sums: th.Tensor, out: th.Tensor | None = None
 ) -> th.Tensor:
@@ -110,10 +124,7 @@ def add_off_diagonal_gram_gradient(
     compute, gram, *rest = saved
     scale = 4 * grad_sums
     if compute.device.type != "cpu" or out is None:
-        if not rest:  # G without its diagonal
-            product = gram @ compute
-        else:  # z M - |z_i|^2 z_i, in the product's dtype (its own rounding is of the same size)
-            product = (compute @ gram).addcmul_(compute, rest[0].unsqueeze(-1).to(compute.dtype), value=-1)
+        product = off_diagonal_gram_product(saved)
         if compute.device.type != "cpu":
             product.mul_(scale[..., None, None])
             return product if out is None else out.add_(product)

@@ -22,9 +22,14 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.sac.policies import Actor, SACPolicy
 from torch import nn
 
+from sb3_simplified_q.common.compiled import CompiledFunction
 from sb3_simplified_q.common.extractors import ImageDictExtractor
 from sb3_simplified_q.common.optimizers import Bf16CopyAdam, fresh_bf16_copy
-from sb3_simplified_q.common.regularizers import add_off_diagonal_gram_gradient, off_diagonal_gram_sums
+from sb3_simplified_q.common.regularizers import (
+    add_off_diagonal_gram_gradient,
+    off_diagonal_gram_product,
+    off_diagonal_gram_sums,
+)
 
 CRITIC_NORMS = (None, "layer", "batch")
 #: Optimizers that get ``fused=True`` by default (one kernel per step instead of one per operation and parameter)
@@ -50,7 +55,13 @@ class MixedPrecisionSequential(nn.Sequential):
         self.autocast_dtype = autocast_dtype
         self.float_output = float_output
 
-    def forward(self, x: th.Tensor) -> th.Tensor:
+    def forward(self, x: th.Tensor, mask_last_relu: bool = True) -> th.Tensor:
+        """
+        :param x: Input
+        :param mask_last_relu: ``False``: the caller applies the mask of the last ReLU to the output's gradient itself,
+            and a last ``EnsembleLinear`` + ``nn.ReLU`` may leave it out of its backward (``EnsembleLinear``'s
+            ``mask_grad``)
+        """
         if self.autocast_dtype is None:
             return super().forward(x)
         layers, index = list(self), 0
@@ -58,7 +69,7 @@ class MixedPrecisionSequential(nn.Sequential):
             while index < len(layers):
                 layer, following = layers[index], layers[index + 1] if index + 1 < len(layers) else None
                 if isinstance(layer, EnsembleLinear) and type(following) is nn.ReLU:  # the ReLU in the product's pass
-                    x, index = layer(x, relu=True), index + 2
+                    x, index = layer(x, relu=True, mask_grad=mask_last_relu or index + 2 < len(layers)), index + 2
                     continue
                 cpu_bf16 = x.device.type == "cpu" and x.dtype == th.bfloat16
                 x, index = (_CpuBf16Tanh.apply(x) if cpu_bf16 and type(layer) is nn.Tanh else layer(x)), index + 1
@@ -119,15 +130,17 @@ class EnsembleLinear(nn.Module):
             self._weight_cast = (key, self.weight.detach().to(th.bfloat16))
         return self._weight_cast[1]
 
-    def forward(self, x: th.Tensor, relu: bool = False) -> th.Tensor:
+    def forward(self, x: th.Tensor, relu: bool = False, mask_grad: bool = True) -> th.Tensor:
         """
         :param x: Input shared by every member ``(B, in_features)`` or one per member ``(n_members, B, in_features)``
         :param relu: Apply a ReLU to the output (on the CPU bf16 path in the product's own pass: see
             ``MixedPrecisionSequential``, which passes it for an ``nn.ReLU`` that follows the layer)
+        :param mask_grad: ``False``: the caller applies the ReLU's mask to the output's gradient itself, and the CPU
+            bf16 backward leaves it out (one pass over the output fewer); the other paths apply it anyway
         :return: ``(n_members, B, out_features)``
         """
         if x.device.type == "cpu" and th.is_autocast_enabled("cpu") and th.get_autocast_dtype("cpu") == th.bfloat16:
-            return _CpuBf16EnsembleLinear.apply(x, self.weight, self.bias, self._bf16_weight(), relu)
+            return _CpuBf16EnsembleLinear.apply(x, self.weight, self.bias, self._bf16_weight(), relu, mask_grad)
         if x.dim() == 2:
             x = x.expand(self.weight.shape[0], -1, -1)
         out = th.baddbmm(self.bias, x, self.weight)
@@ -152,6 +165,33 @@ def _with_ones(x: th.Tensor) -> th.Tensor:
     buffer[..., :dim] = x
     buffer[..., dim] = 1
     return buffer[..., : dim + 1]
+
+
+def _weight_and_bias_products(members: th.Tensor, grad: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+    """
+    The weight and bias gradients ``x^T g`` and ``1^T g`` of an ensemble layer, in one product ``[x, 1]^T g``
+    (``_with_ones``).
+
+    Twin members with inputs at least ``PADDED_WEIGHT_GRAD_MIN_WIDTH`` wide take ``[1, x_0]^T`` and ``[x_1, 1]^T``,
+    copied transposed member by member into one contiguous operand: the product's rows are then ``[b_0; W_0; W_1;
+    b_1]``, and the weights' gradient is one contiguous block, which the parameter's ``.grad`` takes as it is (a
+    bfloat16 gradient of ``Bf16CopyAdam``'s; measured at 2 x 1536 x 2048, one thread: 32.0 against 34.3 ms with the
+    padded copy, ``bmm``'s transposed copy of it, and the copy of the weights' rows).
+
+    :param members: Inputs ``(n, B, d)``
+    :param grad: Gradients of the outputs ``(n, B, out)``
+    :return: The weights' ``(n, d, out)`` and the biases' ``(n, 1, out)`` gradients, in the product's dtype
+    """
+    n_members, n_rows, dim = members.shape
+    if n_members != 2 or dim < PADDED_WEIGHT_GRAD_MIN_WIDTH:
+        product = th.bmm(_with_ones(members).mT, grad)  # (n, d + 1, out)
+        return product[:, :-1], product[:, -1:]
+    operand = members.new_empty((2, dim + 1, n_rows))
+    operand[0, 0], operand[1, dim] = 1, 1
+    operand[0, 1:].copy_(members[0].T)
+    operand[1, :dim].copy_(members[1].T)
+    rows = th.bmm(operand, grad).view(2 * (dim + 1), -1)  # [b_0; W_0; W_1; b_1]
+    return rows[1 : 1 + 2 * dim].view(2, dim, -1), th.stack([rows[:1], rows[-1:]])
 
 
 @contextmanager
@@ -190,8 +230,13 @@ class _CpuBf16EnsembleLinear(th.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx: Any, x: th.Tensor, weight: th.Tensor, bias: th.Tensor, weight_bf16: th.Tensor, relu: bool) -> th.Tensor:
-        """``weight_bf16``: ``weight`` cast to bfloat16 (``EnsembleLinear._bf16_weight``); ``relu``: ReLU of the output."""
+    def forward(
+        ctx: Any, x: th.Tensor, weight: th.Tensor, bias: th.Tensor, weight_bf16: th.Tensor, relu: bool, mask_grad: bool
+    ) -> th.Tensor:
+        """
+        ``weight_bf16``: ``weight`` cast to bfloat16 (``EnsembleLinear._bf16_weight``); ``relu``: ReLU of the output;
+        ``mask_grad``: apply the ReLU's mask in the backward (``False``: the caller does).
+        """
         n_members = weight.shape[0]
         compute = x.to(th.bfloat16)
         if relu and _fused_linear_relu(compute, weight):
@@ -211,7 +256,7 @@ class _CpuBf16EnsembleLinear(th.autograd.Function):
             out = th.baddbmm(bias.to(th.bfloat16), members, weight_bf16)
             if relu:
                 out = out.relu_()
-        ctx.save_for_backward(compute, weight_bf16, out if relu else None)
+        ctx.save_for_backward(compute, weight_bf16, out if relu and mask_grad else None)
         ctx.x_dtype = x.dtype
         # a weight that takes a gradient of any dtype (``grad_dtype`` None: ``Bf16CopyAdam``'s) gets it in bfloat16
         ctx.weight_grad_dtype = th.bfloat16 if getattr(weight, "grad_dtype", weight.dtype) is None else weight.dtype
@@ -231,12 +276,12 @@ class _CpuBf16EnsembleLinear(th.autograd.Function):
             grad_x = grad_x.to(ctx.x_dtype)
         if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
             members = compute.expand(weight_bf16.shape[0], -1, -1) if compute.dim() == 2 else compute
-            product = th.bmm(_with_ones(members).mT, grad)  # (n, in + 1, out): [weight; bias] gradients
+            product_weight, product_bias = _weight_and_bias_products(members, grad)
             # (each cast to a contiguous float32 tensor, which the parameter's .grad takes without another copy, or kept
             # bfloat16 for Bf16CopyAdam)
-            grad_weight = product[:, :-1].to(ctx.weight_grad_dtype) if ctx.needs_input_grad[1] else None
-            grad_bias = product[:, -1:].float() if ctx.needs_input_grad[2] else None
-        return grad_x, grad_weight, grad_bias, None, None
+            grad_weight = product_weight.to(ctx.weight_grad_dtype) if ctx.needs_input_grad[1] else None
+            grad_bias = product_bias.float() if ctx.needs_input_grad[2] else None
+        return grad_x, grad_weight, grad_bias, None, None, None
 
 
 #: Output widths from which a CPU bf16 ``EnsembleLinear`` with a ReLU on a per-member input uses oneDNN's fused product
@@ -263,16 +308,60 @@ def _has_fused_linear() -> bool:
 _HAS_FUSED_LINEAR = _has_fused_linear()
 
 
-#: Rows per block of the heads' product on CPU with bfloat16 features (``_EnsembleHeads``), for features of at least
-#: ``HEAD_ROWS_MIN_NUMEL`` elements per member (smaller ones fit in cache as they are, and the blocks' calls would cost
-#: more than they save: at width 256 and 768 rows, 18 calls an update)
-HEAD_ROWS = 64
-HEAD_ROWS_MIN_NUMEL = 2**20
+#: Features of at least this many elements per member on CPU in a low-precision dtype take the heads' compiled
+#: kernels (``_EnsembleHeads``); below, at width 256, the call of the compiled code costs more than it saves
+COMPILED_HEADS_MIN_NUMEL = 2**20
 
 
-def _head_row_blocks(n_rows: int) -> Iterator[slice]:
-    """The blocks of ``HEAD_ROWS`` rows of the heads' product (the last one may be shorter)."""
-    return (slice(start, start + HEAD_ROWS) for start in range(0, n_rows, HEAD_ROWS))
+def _heads_q(phis: th.Tensor, weight: th.Tensor, bias: th.Tensor) -> th.Tensor:
+    """``q_i = w_i^T phi_i + b_i`` in float32: compiled, one pass over the features in their own dtype."""
+    return (phis.float() * weight).sum(dim=-1) + bias.squeeze(-1)
+
+
+def _heads_features_grad(
+    phis: th.Tensor,
+    weight: th.Tensor,
+    grad_q: th.Tensor,
+    grad_phis: th.Tensor | None,
+    gram_product: th.Tensor | None,
+    gram_scale: th.Tensor | None,
+    relu_mask: bool,
+) -> th.Tensor:
+    """
+    The features' gradient in the heads' backward, compiled, in one pass: ``g w^T``, plus ``gram_scale`` times the
+    Gram sums' ``gram_product`` in the last rows, plus the gradient ``grad_phis`` of the features themselves; through
+    the ReLU that made them with ``relu_mask``; in the features' dtype.
+    """
+    grad = grad_q.unsqueeze(-1) * weight  # (n, B, d)
+    if grad_phis is not None:
+        grad = grad + grad_phis.float()
+    if gram_product is not None:
+        assert gram_scale is not None
+        start = phis.shape[1] - gram_product.shape[1]  # (a padded operand: a cat of the rows compiles 3x slower)
+        grad = grad + gram_scale.view(-1, 1, 1) * th.nn.functional.pad(gram_product, (0, 0, start, 0)).float()
+    if relu_mask:
+        grad = th.where(phis > 0, grad, 0)
+    return grad.to(phis.dtype)
+
+
+def _heads_param_grads(phis: th.Tensor, grad_q: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+    """The heads' own gradients ``g^T phi`` and ``sum g``, compiled (one kernel of these and the features' is slower)."""
+    grad = grad_q.unsqueeze(-1)
+    return (grad * phis.float()).sum(dim=1, keepdim=True), grad.sum(dim=1, keepdim=True)
+
+
+HEADS_Q = CompiledFunction(_heads_q, "The critic heads' forward kernel")
+HEADS_FEATURES_GRAD = CompiledFunction(_heads_features_grad, "The critic heads' backward kernel")
+HEADS_PARAM_GRADS = CompiledFunction(_heads_param_grads, "The critic heads' parameter gradient kernel")
+
+
+def compiled_heads(n_rows: int, width: int, device: th.device, dtype: th.dtype | None) -> bool:
+    """
+    Whether the heads on ``(n_members, n_rows, width)`` features take the compiled kernels: on CPU, in a low-precision
+    dtype, from ``COMPILED_HEADS_MIN_NUMEL`` elements per member, while they compile.
+    """
+    low_precision = dtype is not None and dtype != th.float32
+    return device.type == "cpu" and low_precision and n_rows * width >= COMPILED_HEADS_MIN_NUMEL and HEADS_Q.available
 
 
 class _EnsembleHeads(th.autograd.Function):
@@ -283,59 +372,85 @@ class _EnsembleHeads(th.autograd.Function):
     ``phi^T g`` reads ``phi`` transposed, a slow path on CPU).
 
     With ``gram_start``, it also returns the off-diagonal Gram sums of the features' rows from ``gram_start`` on
-    (``off_diagonal_gram_sums``: the NTK penalty's), and the backward adds their gradient in place to the heads' one.
+    (``off_diagonal_gram_sums``: the NTK penalty's), and the backward adds their gradient to the heads' one.
     Features used by two functions would get two full-size gradients (one of them a zero-padded copy of the rows'),
     then their sum: three passes over the largest tensor of the update.
+
+    It returns the features too, as a view: their gradient from elsewhere (DR3, say) joins the heads' in its backward.
+    With ``relu_mask`` (the features are the output of a ReLU whose layer leaves its mask to the caller:
+    ``EnsembleLinear``'s ``mask_grad=False``) the backward applies the ReLU's mask to that sum, in the same pass.
+
+    On CPU, for low-precision features of at least ``COMPILED_HEADS_MIN_NUMEL`` elements per member, the forward and
+    the backward run compiled kernels (``HEADS_Q``, ``HEADS_FEATURES_GRAD``, ``HEADS_PARAM_GRADS``) that read the
+    features in their dtype (measured on the paper's critic, 2 x 1536 x 2048 in bf16, one thread, in isolation: 0.7
+    against 4.6 ms for the forward pass, 3.3 against 9.0 ms for the backward with the ReLU's mask); else the product
+    runs on a float32 copy of the features.
     """
 
     @staticmethod
     def forward(
-        ctx: Any, phis: th.Tensor, weight: th.Tensor, bias: th.Tensor, gram_start: int | None
-    ) -> tuple[th.Tensor, th.Tensor]:
+        ctx: Any, phis: th.Tensor, weight: th.Tensor, bias: th.Tensor, gram_start: int | None, relu_mask: bool = False
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         """
         :param phis: Features ``(n, B, d)``
         :param weight: Head weights ``(n, 1, d)``
         :param bias: Head biases ``(n, 1, 1)``
         :param gram_start: First row of the Gram sums (``None``: no sums)
-        :return: Q-values ``(n, B)``, float32, and the Gram sums ``(n,)`` (zeros without ``gram_start``)
+        :param relu_mask: Apply the mask of the ReLU that made ``phis`` to their gradient
+        :return: Q-values ``(n, B)``, float32, the Gram sums ``(n,)`` (zeros without ``gram_start``), and ``phis``
         """
+        ctx.set_materialize_grads(False)
         if gram_start is None:
             sums, saved = weight.new_zeros(phis.shape[0]), ()
             ctx.mark_non_differentiable(sums)
         else:
             sums, saved = off_diagonal_gram_sums(phis[:, gram_start:])
-        ctx.phis_dtype, ctx.gram_start = phis.dtype, gram_start
-        ctx.chunked = phis.dtype != th.float32 and phis.device.type == "cpu" and phis[0].numel() >= HEAD_ROWS_MIN_NUMEL
-        if not ctx.chunked:
-            wide = phis.float()
-            ctx.save_for_backward(wide, weight, *saved)
-            return th.baddbmm(bias, wide, weight.mT).squeeze(-1), sums
-        # CPU, low-precision features: widened a block of rows at a time, each block still in cache for its product
-        # (no float32 copy of the whole: measured 2.6 against 6.1 ms at 2 x 1536 x 2048 in bf16, one thread)
-        ctx.save_for_backward(phis, weight, *saved)
-        q = phis.new_empty(phis.shape[:-1], dtype=th.float32)
-        for rows in _head_row_blocks(phis.shape[1]):
-            q[:, rows] = th.baddbmm(bias, phis[:, rows].float(), weight.mT).squeeze(-1)
-        return q, sums
+        ctx.phis_dtype, ctx.relu_mask, ctx.q_shape = phis.dtype, relu_mask, phis.shape[:2]
+        ctx.compiled = compiled_heads(phis.shape[1], phis.shape[2], phis.device, phis.dtype)
+        if ctx.compiled:
+            ctx.save_for_backward(phis, weight, *saved)
+            return HEADS_Q(phis, weight, bias), sums, phis
+        wide = phis.float()
+        ctx.save_for_backward(phis if relu_mask else None, wide, weight, *saved)
+        return th.baddbmm(bias, wide, weight.mT).squeeze(-1), sums, phis
 
     @staticmethod
-    def backward(ctx: Any, grad_q: th.Tensor, grad_sums: th.Tensor) -> tuple[th.Tensor | None, ...]:
-        wide, weight, *gram_saved = ctx.saved_tensors
+    def backward(
+        ctx: Any, grad_q: th.Tensor | None, grad_sums: th.Tensor | None, grad_phis: th.Tensor | None
+    ) -> tuple[th.Tensor | None, ...]:
+        if ctx.compiled:
+            phis, weight, *gram_saved = ctx.saved_tensors
+        else:
+            phis, wide, weight, *gram_saved = ctx.saved_tensors
+        if grad_q is None:
+            grad_q = weight.new_zeros(ctx.q_shape)
+        if not gram_saved or grad_sums is None:
+            gram_saved = []
+        if ctx.compiled:
+            gram_product = off_diagonal_gram_product(tuple(gram_saved)) if gram_saved else None
+            scale = 4 * grad_sums if gram_saved else None  # type: ignore[operator]
+            grad_features = grad_weight = grad_bias = None
+            if ctx.needs_input_grad[0]:
+                grad_features = HEADS_FEATURES_GRAD(phis, weight, grad_q, grad_phis, gram_product, scale, ctx.relu_mask)
+            if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
+                grad_weight, grad_bias = HEADS_PARAM_GRADS(phis, grad_q)
+            return grad_features, grad_weight, grad_bias, None, None
         grad = grad_q.unsqueeze(-1)  # (n, B, 1)
-        grad_phis = grad_weight = grad_bias = None
+        grad_features = grad_weight = grad_bias = None
         if ctx.needs_input_grad[0]:  # the outer product g w^T, computed in the features' dtype
-            grad_phis = th.bmm(grad.to(ctx.phis_dtype), weight.to(ctx.phis_dtype))
+            grad_features = th.bmm(grad.to(ctx.phis_dtype), weight.to(ctx.phis_dtype))
             if gram_saved:
-                add_off_diagonal_gram_gradient(gram_saved, grad_sums, out=grad_phis[:, ctx.gram_start :])
-        if ctx.needs_input_grad[1] and not ctx.chunked:
+                start = grad_features.shape[1] - gram_saved[0].shape[-2]
+                add_off_diagonal_gram_gradient(tuple(gram_saved), grad_sums, out=grad_features[:, start:])  # type: ignore[arg-type]
+            if grad_phis is not None:
+                grad_features.add_(grad_phis.to(ctx.phis_dtype))
+            if ctx.relu_mask:
+                grad_features = th.ops.aten.threshold_backward(grad_features, phis, 0)
+        if ctx.needs_input_grad[1]:
             grad_weight = th.bmm(grad.mT, wide)
-        elif ctx.needs_input_grad[1]:  # g^T phi over the same blocks of rows as the forward pass
-            grad_weight = weight.new_zeros(weight.shape)
-            for rows in _head_row_blocks(wide.shape[1]):
-                grad_weight.baddbmm_(grad[:, rows].mT, wide[:, rows].float())
         if ctx.needs_input_grad[2]:
             grad_bias = grad.sum(dim=1, keepdim=True)
-        return grad_phis, grad_weight, grad_bias, None
+        return grad_features, grad_weight, grad_bias, None, None
 
 
 class EnsembleLayerNorm(nn.LayerNorm):
@@ -497,11 +612,30 @@ class FeatureCritic(BaseModel):
         :param gram_start: First row of the Gram sums (``None``: zeros, no gradient)
         :return: Q-values ``(n_critics, B)``, features ``(n_critics, B, latent_dim)``, Gram sums ``(n_critics,)``
         """
-        phis = self.trunk(th.cat([embedding, actions], dim=1))
+        inputs = th.cat([embedding, actions], dim=1)
+        # the heads' compiled backward applies the last ReLU's mask in its own pass: the layer leaves it out
+        heads_mask = self._last_relu_fused and compiled_heads(len(inputs), self.latent_dim, inputs.device, self._dtype)
+        phis = self.trunk(inputs, mask_last_relu=not heads_mask)
         weight = th.stack([head.weight for head in self.heads])  # (n_critics, 1, latent_dim)
         bias = th.stack([head.bias for head in self.heads]).unsqueeze(-1)  # (n_critics, 1, 1)
-        q_values, sums = _EnsembleHeads.apply(phis, weight, bias, gram_start)
+        q_values, sums, phis = _EnsembleHeads.apply(phis, weight, bias, gram_start, heads_mask)
         return q_values, phis, sums
+
+    @property
+    def _dtype(self) -> th.dtype | None:
+        """The features' dtype on CPU: the trunk's autocast dtype, else float32."""
+        return self.trunk.autocast_dtype or th.float32
+
+    @property
+    def _last_relu_fused(self) -> bool:
+        """Whether the trunk ends in ``EnsembleLinear`` + ``nn.ReLU`` under bf16 autocast (the layer's CPU bf16 path)."""
+        layers = list(self.trunk)
+        return (
+            self.trunk.autocast_dtype == th.bfloat16
+            and len(layers) >= 2
+            and isinstance(layers[-2], EnsembleLinear)
+            and type(layers[-1]) is nn.ReLU
+        )
 
     def features(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
         """
