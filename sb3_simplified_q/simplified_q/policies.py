@@ -151,19 +151,23 @@ class EnsembleLinear(nn.Module):
 PADDED_WEIGHT_GRAD_MIN_WIDTH = 1024
 
 
-def _with_ones(x: th.Tensor) -> th.Tensor:
+def _with_ones(x: th.Tensor, first: tuple[bool, ...] | None = None) -> th.Tensor:
     """
     ``[x, 1]`` (``(..., n, d + 1)``): ``[x, 1]^T g`` is the weight gradient with the bias gradient as its last row,
     in one product. From ``d = PADDED_WEIGHT_GRAD_MIN_WIDTH`` it is a view of a buffer 16 columns wider: on CPU,
     bfloat16 ``bmm(x.mT, g)`` with a contiguous ``x`` takes a path about half as fast as with a strided one, which
     ``bmm`` copies, transposed, into a contiguous operand (measured at ``d = 2048``, 1536 rows, one thread: 460 against
-    850 GFLOP/s with both copies counted, the buffer's about 1-2 ms and the transposed one about 5 ms); at ``d = 256``
-    the strided path is the slower one.
+    850 GFLOP/s with both copies counted, the buffer's about 1-2 ms and the transposed one about 5 ms; a transposed copy
+    of ``x`` of our own took twice as long as ``bmm``'s in the update); at ``d = 256`` the strided path is the slower one.
+
+    :param x: Inputs ``(n_members, n, d)``
+    :param first: Per member, whether its column of ones comes first (``[1, x]``) instead of last (``None``: last)
     """
     dim = x.shape[-1]
     buffer = x.new_empty((*x.shape[:-1], dim + (16 if dim >= PADDED_WEIGHT_GRAD_MIN_WIDTH else 1)))
-    buffer[..., :dim] = x
-    buffer[..., dim] = 1
+    for member, ones_first in enumerate(first or (False,) * x.shape[0]):
+        buffer[member, :, int(ones_first) : int(ones_first) + dim] = x[member]
+        buffer[member, :, 0 if ones_first else dim] = 1
     return buffer[..., : dim + 1]
 
 
@@ -172,25 +176,20 @@ def _weight_and_bias_products(members: th.Tensor, grad: th.Tensor) -> tuple[th.T
     The weight and bias gradients ``x^T g`` and ``1^T g`` of an ensemble layer, in one product ``[x, 1]^T g``
     (``_with_ones``).
 
-    Twin members with inputs at least ``PADDED_WEIGHT_GRAD_MIN_WIDTH`` wide take ``[1, x_0]^T`` and ``[x_1, 1]^T``,
-    copied transposed member by member into one contiguous operand: the product's rows are then ``[b_0; W_0; W_1;
-    b_1]``, and the weights' gradient is one contiguous block, which the parameter's ``.grad`` takes as it is (a
-    bfloat16 gradient of ``Bf16CopyAdam``'s; measured at 2 x 1536 x 2048, one thread: 32.0 against 34.3 ms with the
-    padded copy, ``bmm``'s transposed copy of it, and the copy of the weights' rows).
+    Twin members with inputs at least ``PADDED_WEIGHT_GRAD_MIN_WIDTH`` wide take ``[1, x_0]`` and ``[x_1, 1]``: the
+    product's rows are then ``[b_0; W_0; W_1; b_1]``, and the weights' gradient is one contiguous block, which the
+    parameter's ``.grad`` takes as it is (a bfloat16 gradient of ``Bf16CopyAdam``'s; else autograd copies it, some 3 ms
+    of the paper's update on one thread).
 
     :param members: Inputs ``(n, B, d)``
     :param grad: Gradients of the outputs ``(n, B, out)``
     :return: The weights' ``(n, d, out)`` and the biases' ``(n, 1, out)`` gradients, in the product's dtype
     """
-    n_members, n_rows, dim = members.shape
+    n_members, dim = members.shape[0], members.shape[-1]
     if n_members != 2 or dim < PADDED_WEIGHT_GRAD_MIN_WIDTH:
         product = th.bmm(_with_ones(members).mT, grad)  # (n, d + 1, out)
         return product[:, :-1], product[:, -1:]
-    operand = members.new_empty((2, dim + 1, n_rows))
-    operand[0, 0], operand[1, dim] = 1, 1
-    operand[0, 1:].copy_(members[0].T)
-    operand[1, :dim].copy_(members[1].T)
-    rows = th.bmm(operand, grad).view(2 * (dim + 1), -1)  # [b_0; W_0; W_1; b_1]
+    rows = th.bmm(_with_ones(members, first=(True, False)).mT, grad).view(2 * (dim + 1), -1)  # [b_0; W_0; W_1; b_1]
     return rows[1 : 1 + 2 * dim].view(2, dim, -1), th.stack([rows[:1], rows[-1:]])
 
 
@@ -309,8 +308,10 @@ _HAS_FUSED_LINEAR = _has_fused_linear()
 
 
 #: Features of at least this many elements per member on CPU in a low-precision dtype take the heads' compiled
-#: kernels (``_EnsembleHeads``); below, at width 256, the call of the compiled code costs more than it saves
-COMPILED_HEADS_MIN_NUMEL = 2**20
+#: kernels (``_EnsembleHeads``): 256 rows at width 256 and up (measured there, one thread: an update of the image agent
+#: 12.8-13.0 against 13.5-13.8 ms, of the low-dim agent 12.1-12.9 against 12.9-13.5 ms); the call of compiled code costs
+#: some tens of microseconds of its own
+COMPILED_HEADS_MIN_NUMEL = 2**16
 
 
 def _heads_q(phis: th.Tensor, weight: th.Tensor, bias: th.Tensor) -> th.Tensor:
