@@ -15,6 +15,8 @@ from typing import Any
 import numpy as np
 import torch as th
 
+from sb3_simplified_q.common.compiled import CompiledFunction
+
 NTK_MODES = ("gram", "cross")
 CQL_MODES = ("weighted", "logsumexp", "robomimic")
 
@@ -76,18 +78,50 @@ def off_diagonal_gram_sums(z: th.Tensor) -> tuple[th.Tensor, tuple[th.Tensor, ..
         if _rows_of_a_larger_block(z):
             # rows of the critics' features (as the heads pass them): one product per member on its own contiguous
             # block, no copy of the whole view
-            gram = th.stack([z[i] @ z[i].T for i in range(z.shape[0])])  # (members, n, n)
+            gram = _member_products([(z[i], z[i].T) for i in range(z.shape[0])])  # (members, n, n)
         else:
             # (a strided view makes the CPU products copy it again, transposed, each time: one copy here instead)
             z = z.contiguous()
             gram = z @ z.transpose(-1, -2)  # (..., n, n)
         gram.diagonal(dim1=-2, dim2=-1).zero_()  # the off-diagonal entries alone: no difference of large sums
-        return (gram.to(wide) ** 2).sum(dim=(-1, -2)), (z.to(gram.dtype), gram)
+        return _squared_sums(gram, wide), (z.to(gram.dtype), gram)
     z = z.contiguous()
     gram = z.transpose(-1, -2) @ z  # (..., d, d)
     compute = z.to(gram.dtype)  # the product's dtype: bfloat16 under autocast
     squared_norms = (compute.to(wide) ** 2).sum(dim=-1)  # (..., n)
     return (gram.to(wide) ** 2).sum(dim=(-1, -2)) - (squared_norms**2).sum(dim=-1), (compute, gram, squared_norms)
+
+
+def _squared_sum_of(gram: th.Tensor, wide: th.dtype) -> th.Tensor:
+    """The sum of the squares over the last two dimensions, in ``wide``."""
+    return (gram.to(wide) ** 2).sum(dim=(-1, -2))
+
+
+#: ``_squared_sum_of`` compiled: one pass over a low-precision Gram matrix on CPU (measured at 2 x 1024 x 1024 in bf16,
+#: one thread, in the paper's update: the float32 square and its sum take about 1.9 ms)
+SQUARED_SUMS = CompiledFunction(_squared_sum_of, "The Gram matrix's squared sums")
+#: Gram matrices of at least this many elements on CPU take ``SQUARED_SUMS`` (below, its call costs more than it saves)
+COMPILED_SUMS_MIN_NUMEL = 2**16
+
+
+def _squared_sums(gram: th.Tensor, wide: th.dtype) -> th.Tensor:
+    """``_squared_sum_of``, compiled for a large low-precision matrix on CPU."""
+    large = gram.device.type == "cpu" and gram.dtype != wide and gram.numel() >= COMPILED_SUMS_MIN_NUMEL
+    return SQUARED_SUMS(gram, wide) if large else _squared_sum_of(gram, wide)
+
+
+def _member_products(pairs: list[tuple[th.Tensor, th.Tensor]]) -> th.Tensor:
+    """
+    ``stack([a @ b for a, b in pairs])``, each product written into its place in one tensor (no copy for the stack),
+    where autocast does not choose their dtype.
+    """
+    a, b = pairs[0]
+    if th.is_autocast_enabled(a.device.type) or any(x.dtype != a.dtype for pair in pairs for x in pair):
+        return th.stack([x @ y for x, y in pairs])
+    out = a.new_empty((len(pairs), a.shape[0], b.shape[1]))
+    for index, (x, y) in enumerate(pairs):
+        th.mm(x, y, out=out[index])
+    return out
 
 
 def _rows_of_a_larger_block(z: th.Tensor) -> bool:
@@ -104,6 +138,8 @@ def off_diagonal_gram_product(saved: tuple[th.Tensor, ...]) -> th.Tensor:
     :return: A tensor of ``z``'s shape
     """
     compute, gram, *rest = saved
+    if not rest and _rows_of_a_larger_block(compute):  # (G - diag G) z per member: no copy of the rows
+        return _member_products([(gram[i], compute[i]) for i in range(compute.shape[0])])
     if not rest:  # G without its diagonal
         return gram @ compute
     return (compute @ gram).addcmul_(compute, rest[0].unsqueeze(-1).to(compute.dtype), value=-1)
