@@ -501,15 +501,13 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
                 if self.use_sde:
                     self.actor.reset_noise()
 
-                # Entropy coefficient (SAC's automatic tuning)
+                # Entropy coefficient (SAC's automatic tuning; its loss takes the actor's backward pass, its value is
+                # the one before its step, as in SAC)
                 actions_pi, log_prob = self.actor.action_log_prob(data.observations)
                 log_prob = log_prob.reshape(-1, 1)
+                # BC's action: the mode of the distribution of that same forward pass (no second pass of the actor)
+                mode_pi = self.actor.action_dist.get_actions(deterministic=True) if self.actor_bc_coef > 0 else None
                 ent_coef, ent_coef_loss = self._entropy_coefficient(log_prob)
-                if ent_coef_loss is not None:
-                    assert self.ent_coef_optimizer is not None
-                    self.ent_coef_optimizer.zero_grad()
-                    ent_coef_loss.backward()
-                    self.ent_coef_optimizer.step()
 
                 with th.no_grad():
                     next_actions, next_log_prob = self.actor.action_log_prob(data.next_observations)
@@ -590,16 +588,23 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
                 with _requires_grad(self._critic_head_parameters, False):
                     q_pi = self.critic.q_and_features(embedding.detach(), actions_pi)[0].min(dim=0).values.unsqueeze(-1)
                     actor_loss = (ent_coef * log_prob - q_pi).mean()
-                    if self.actor_bc_coef > 0:
+                    if mode_pi is not None:
                         n_demo = self.replay_buffer.last_demo_count  # type: ignore[attr-defined]
-                        bc_loss = ((self.actor(data.observations, deterministic=True) - data.actions) ** 2)[:n_demo]
+                        bc_loss = ((mode_pi - data.actions) ** 2)[:n_demo]
                         bc_loss = bc_loss.sum(dim=-1).mean() if n_demo > 0 else zero
                         actor_loss = actor_loss + self.actor_bc_coef * q_pi.abs().mean().detach() * bc_loss
                     self.actor.optimizer.zero_grad()
-                    actor_loss.backward()
+                    if ent_coef_loss is not None:
+                        assert self.ent_coef_optimizer is not None
+                        self.ent_coef_optimizer.zero_grad()
+                    # (the two losses share no parameter: one backward pass gives each its own gradient)
+                    (actor_loss if ent_coef_loss is None else actor_loss + ent_coef_loss).backward()
                 if self._critic_has_modes:
                     self.critic.set_training_mode(True)
                 self.actor.optimizer.step()
+                if ent_coef_loss is not None:
+                    assert self.ent_coef_optimizer is not None
+                    self.ent_coef_optimizer.step()
 
                 if self.critic_target is not None and self._n_updates % self.target_update_interval == 0:
                     polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
