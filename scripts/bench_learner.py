@@ -36,6 +36,7 @@ import os
 import tempfile
 import time
 from collections.abc import Callable
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -205,16 +206,9 @@ def best_seconds(run: Callable[[], object], repeats: int, calls: int) -> float:
 PROFILE_GROUPS = {
     "matmul": ("aten::bmm", "aten::baddbmm", "aten::mm", "aten::addmm", "aten::matmul", "mkldnn::_linear_pointwise"),
     "casts": ("aten::copy_", "aten::_to_copy"),
-    # (Bf16CopyAdam's compiled pass is the update's only compiled graph)
-    "Adam": (
-        "aten::_foreach",
-        "aten::_fused_adam",
-        "aten::lerp",
-        "aten::addcdiv",
-        "aten::addcmul",
-        "aten::sqrt",
-        "## Call Compiled",
-    ),
+    # (a compiled graph run inside an optimiser's step is Bf16CopyAdam's pass: see profile_shares)
+    "Adam": ("aten::_foreach", "aten::_fused_adam", "aten::lerp", "aten::addcdiv", "aten::addcmul", "aten::sqrt"),
+    "compiled heads/Gram kernels": ("## Call Compiled",),
     "cat/stack": ("aten::cat", "aten::stack"),
     "relu": ("aten::relu", "aten::clamp_min", "aten::threshold_backward"),
 }
@@ -228,11 +222,23 @@ def profile_shares(model, n_updates: int) -> list[str]:
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         model.train(gradient_steps=n_updates, batch_size=model.batch_size)
     totals = dict.fromkeys([*PROFILE_GROUPS, "other"], 0.0)
-    for event in prof.key_averages():
-        group = next((g for g, prefixes in PROFILE_GROUPS.items() if event.key.startswith(prefixes)), "other")
+    for event in prof.events():
+        group = next((g for g, prefixes in PROFILE_GROUPS.items() if event.name.startswith(prefixes)), "other")
+        if group == "compiled heads/Gram kernels" and _inside(event, "Optimizer.step"):
+            group = "Adam"
         totals[group] += event.self_cpu_time_total
     whole = sum(totals.values())
     return [f"{group} {100 * t / whole:.0f}%" for group, t in totals.items()]
+
+
+def _inside(event: Any, prefix: str) -> bool:
+    """Whether a profiler event runs inside one whose name starts with ``prefix``."""
+    parent = event.cpu_parent
+    while parent is not None:
+        if parent.name.startswith(prefix):
+            return True
+        parent = parent.cpu_parent
+    return False
 
 
 def trunk_seconds(make: Callable[[], nn.Module], batch: int, input_dim: int, dtype: th.dtype | None, repeats: int) -> float:
