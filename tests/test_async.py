@@ -1,6 +1,7 @@
 """Asynchronous acting and learning (``async_learning=True``): counts, weights, callbacks, errors, interruption, resume."""
 
 import os
+import shutil
 import threading
 import time
 
@@ -212,15 +213,31 @@ def test_realtime_grasp_env_steps_at_10_hz():
     assert time.perf_counter() - start < 0.4
 
 
-def test_async_learner_steps_the_bf16_critic_with_bf16_copy_adam():
-    """Under mixed_precision="bf16" the learner thread steps the critic with Bf16CopyAdam; the critic reads its copies."""
+def test_async_learner_steps_the_bf16_critic_with_bf16_copy_adam(monkeypatch):
+    """Under mixed_precision="bf16" the learner thread steps the critic with Bf16CopyAdam; the critic reads its copies;
+    the heads' compiled kernels run in the learner thread (where a C++ compiler is there to compile them)."""
     from sb3_simplified_q.common.optimizers import Bf16CopyAdam
+    from sb3_simplified_q.simplified_q import policies
     from sb3_simplified_q.simplified_q.policies import EnsembleLinear
 
+    monkeypatch.setattr(policies, "COMPILED_HEADS_MIN_NUMEL", 1)  # (the test's features are small)
+    threads = set()
+    decide = policies.compiled_heads
+
+    def recorded(*args):
+        taken = decide(*args)
+        if taken:
+            threads.add(threading.current_thread().name)
+        return taken
+
+    monkeypatch.setattr(policies, "compiled_heads", recorded)
     model = make(policy_kwargs=dict(net_arch=[32, 32], mixed_precision="bf16"))
     assert isinstance(model.critic.optimizer, Bf16CopyAdam)
     model.learn(60)
     assert model._n_updates == model.num_timesteps >= 60
+    assert threads and threading.main_thread().name not in threads  # the heads' kernels ran in the learner thread
+    if any(map(shutil.which, ("g++", "c++"))):
+        assert policies.HEADS_Q.available and policies.HEADS_FEATURES_GRAD.available
     for layer in (m for m in model.critic.modules() if isinstance(m, EnsembleLinear)):
         assert layer._bf16_weight() is layer.weight.bf16_copy[1]
         assert th.equal(layer.weight.bf16_copy[1], layer.weight.detach().bfloat16())
