@@ -153,7 +153,7 @@ PADDED_WEIGHT_GRAD_MIN_WIDTH = 1024
 
 def _with_ones(x: th.Tensor, first: tuple[bool, ...] | None = None) -> th.Tensor:
     """
-    ``[x, 1]`` (``(..., n, d + 1)``): ``[x, 1]^T g`` is the weight gradient with the bias gradient as its last row,
+    ``[x, 1]`` (``(n_members, n, d + 1)``): ``[x, 1]^T g`` is the weight gradient with the bias gradient as its last row,
     in one product. From ``d = PADDED_WEIGHT_GRAD_MIN_WIDTH`` it is a view of a buffer 16 columns wider: on CPU,
     bfloat16 ``bmm(x.mT, g)`` with a contiguous ``x`` takes a path about half as fast as with a strided one, which
     ``bmm`` copies, transposed, into a contiguous operand (measured at ``d = 2048``, 1536 rows, one thread: 460 against
