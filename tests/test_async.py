@@ -69,6 +69,38 @@ def test_async_does_as_many_updates_as_the_utd_bound_allows(utd):
     assert all(updates <= target for _, updates, target in callback.rollouts)
 
 
+def test_a_callback_that_stops_the_run_leaves_the_completed_rollouts_their_updates():
+    """A callback that stops the run (``on_step`` returns False) while the learner lags: the learner still does the
+    updates owed for the rollouts completed before (what the serial schedule did), and none is left owed."""
+
+    class StopInThirdRollout(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.rollouts, self.boundary = 0, None
+
+        def _on_rollout_start(self) -> None:
+            self.rollouts += 1
+            if self.rollouts == 3:
+                self.boundary = self.model.num_timesteps
+
+        def _on_step(self) -> bool:
+            return self.rollouts < 3
+
+    model = make(async_max_lag=None)  # (the actor never waits: the learner falls behind)
+    train = model.train
+
+    def slow_train(*args, **kwargs):
+        time.sleep(0.01)
+        return train(*args, **kwargs)
+
+    model.train = slow_train
+    callback = StopInThirdRollout()
+    model.learn(10_000, callback=callback)
+    assert callback.boundary == 16 and model.num_timesteps > callback.boundary  # two rollouts of 8 steps, then one step
+    # (the learner may also have done the stopped rollout's update, if it took that step's target before the stop)
+    assert callback.boundary <= model._n_updates <= model.num_timesteps and model._async_update_debt == 0
+
+
 def test_async_learner_and_actor_overlap_and_the_lag_bound_holds():
     model = make(async_max_lag=0)
     callback = Recorder()

@@ -56,6 +56,8 @@ class AsyncRunner:
         self.updates0 = int(model._n_updates)
         self.debt0 = float(getattr(model, "_async_update_debt", 0.0))
         self.n_published = 0
+        #: Once set (``finish(until_timesteps)``), the env steps past which no update is owed
+        self._last_owed_step: int | None = None
         self._since_publish = 0
         self.acting_policy = copy.deepcopy(model.policy)
         self.acting_policy.set_training_mode(False)
@@ -65,7 +67,10 @@ class AsyncRunner:
     def _owed(self) -> float:
         """Updates the UTD bound allows since this ``learn()`` started (fractional)."""
         start = max(self.steps0, int(self.model.learning_starts))
-        return self.debt0 + self.utd * max(0, int(self.model.num_timesteps) - start)
+        steps = int(self.model.num_timesteps)
+        if self._last_owed_step is not None:
+            steps = min(steps, self._last_owed_step)
+        return self.debt0 + self.utd * max(0, steps - start)
 
     def target_updates(self) -> int:
         """:return: The number of updates (``model._n_updates``) the learner may reach now"""
@@ -161,9 +166,15 @@ class AsyncRunner:
                 self._pause_requests -= 1
                 self._cond.notify_all()
 
-    def finish(self) -> None:
-        """Let the learner reach its target (the same number of updates as the serial schedule), then stop it."""
+    def finish(self, until_timesteps: int | None = None) -> None:
+        """
+        Let the learner reach its target (the same number of updates as the serial schedule), then stop it.
+
+        :param until_timesteps: Owe no update for the env steps past this count (those of a rollout a callback
+            stopped: the serial schedule does none for them)
+        """
         with self._cond:
+            self._last_owed_step = until_timesteps
             self._finishing = True
             self._cond.notify_all()
         self.thread.join()
@@ -266,9 +277,9 @@ class AsyncLearningMixin:
         completed = False
         try:
             runner.start()
-            finished = True
             while model.num_timesteps < total_timesteps:
                 runner.wait_for_learner()
+                rollout_start = int(model.num_timesteps)
                 rollout = model.collect_rollouts(
                     model.env,
                     train_freq=model.train_freq,
@@ -280,9 +291,11 @@ class AsyncLearningMixin:
                 )
                 runner.check()
                 if not rollout.continue_training:
-                    finished = False
+                    # a callback stopped the run: the updates of the rollouts it completed, as serially (the learner
+                    # would else stop up to max_lag updates short, as many as it lagged)
+                    runner.finish(until_timesteps=rollout_start)
                     break
-            if finished:
+            else:
                 runner.finish()
             completed = True
         finally:
