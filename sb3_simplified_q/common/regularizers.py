@@ -89,7 +89,7 @@ def off_diagonal_gram_sums(z: th.Tensor) -> tuple[th.Tensor, tuple[th.Tensor, ..
     gram = z.transpose(-1, -2) @ z  # (..., d, d)
     compute = z.to(gram.dtype)  # the product's dtype: bfloat16 under autocast
     squared_norms = (compute.to(wide) ** 2).sum(dim=-1)  # (..., n)
-    return (gram.to(wide) ** 2).sum(dim=(-1, -2)) - (squared_norms**2).sum(dim=-1), (compute, gram, squared_norms)
+    return _squared_sum_of(gram, wide) - (squared_norms**2).sum(dim=-1), (compute, gram, squared_norms)
 
 
 def _squared_sum_of(gram: th.Tensor, wide: th.dtype) -> th.Tensor:

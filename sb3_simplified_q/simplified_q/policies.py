@@ -165,7 +165,11 @@ def _with_ones(x: th.Tensor, first: tuple[bool, ...] | None = None) -> th.Tensor
     """
     dim = x.shape[-1]
     buffer = x.new_empty((*x.shape[:-1], dim + (16 if dim >= PADDED_WEIGHT_GRAD_MIN_WIDTH else 1)))
-    for member, ones_first in enumerate(first or (False,) * x.shape[0]):
+    if first is None:  # (one copy for all the members)
+        buffer[..., :dim] = x
+        buffer[..., dim] = 1
+        return buffer[..., : dim + 1]
+    for member, ones_first in enumerate(first):
         buffer[member, :, int(ones_first) : int(ones_first) + dim] = x[member]
         buffer[member, :, 0 if ones_first else dim] = 1
     return buffer[..., : dim + 1]
@@ -356,13 +360,13 @@ HEADS_FEATURES_GRAD = CompiledFunction(_heads_features_grad, "The critic heads' 
 HEADS_PARAM_GRADS = CompiledFunction(_heads_param_grads, "The critic heads' parameter gradient kernel")
 
 
-def compiled_heads(n_rows: int, width: int, device: th.device, dtype: th.dtype | None) -> bool:
+def compiled_heads(n_rows: int, width: int, device: th.device, dtype: th.dtype) -> bool:
     """
     Whether the heads on ``(n_members, n_rows, width)`` features take the compiled kernels: on CPU, in a low-precision
     dtype, from ``COMPILED_HEADS_MIN_NUMEL`` elements per member, while they compile.
     """
-    low_precision = dtype is not None and dtype != th.float32
-    return device.type == "cpu" and low_precision and n_rows * width >= COMPILED_HEADS_MIN_NUMEL and HEADS_Q.available
+    large = n_rows * width >= COMPILED_HEADS_MIN_NUMEL
+    return device.type == "cpu" and dtype != th.float32 and large and HEADS_Q.available
 
 
 class _EnsembleHeads(th.autograd.Function):
@@ -615,17 +619,12 @@ class FeatureCritic(BaseModel):
         """
         inputs = th.cat([embedding, actions], dim=1)
         # the heads' compiled backward applies the last ReLU's mask in its own pass: the layer leaves it out
-        heads_mask = self._last_relu_fused and compiled_heads(len(inputs), self.latent_dim, inputs.device, self._dtype)
+        heads_mask = self._last_relu_fused and compiled_heads(len(inputs), self.latent_dim, inputs.device, th.bfloat16)
         phis = self.trunk(inputs, mask_last_relu=not heads_mask)
         weight = th.stack([head.weight for head in self.heads])  # (n_critics, 1, latent_dim)
         bias = th.stack([head.bias for head in self.heads]).unsqueeze(-1)  # (n_critics, 1, 1)
         q_values, sums, phis = _EnsembleHeads.apply(phis, weight, bias, gram_start, heads_mask)
         return q_values, phis, sums
-
-    @property
-    def _dtype(self) -> th.dtype | None:
-        """The features' dtype on CPU: the trunk's autocast dtype, else float32."""
-        return self.trunk.autocast_dtype or th.float32
 
     @property
     def _last_relu_fused(self) -> bool:

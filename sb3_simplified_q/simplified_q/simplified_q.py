@@ -508,6 +508,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
                 # BC's action: the mode of the distribution of that same forward pass (no second pass of the actor)
                 mode_pi = self.actor.action_dist.get_actions(deterministic=True) if self.actor_bc_coef > 0 else None
                 ent_coef, ent_coef_loss = self._entropy_coefficient(log_prob)
+                ent_coef_optimizer = self.ent_coef_optimizer if ent_coef_loss is not None else None
 
                 with th.no_grad():
                     next_actions, next_log_prob = self.actor.action_log_prob(data.next_observations)
@@ -594,17 +595,15 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
                         bc_loss = bc_loss.sum(dim=-1).mean() if n_demo > 0 else zero
                         actor_loss = actor_loss + self.actor_bc_coef * q_pi.abs().mean().detach() * bc_loss
                     self.actor.optimizer.zero_grad()
-                    if ent_coef_loss is not None:
-                        assert self.ent_coef_optimizer is not None
-                        self.ent_coef_optimizer.zero_grad()
+                    if ent_coef_optimizer is not None:
+                        ent_coef_optimizer.zero_grad()
                     # (the two losses share no parameter: one backward pass gives each its own gradient)
                     (actor_loss if ent_coef_loss is None else actor_loss + ent_coef_loss).backward()
                 if self._critic_has_modes:
                     self.critic.set_training_mode(True)
                 self.actor.optimizer.step()
-                if ent_coef_loss is not None:
-                    assert self.ent_coef_optimizer is not None
-                    self.ent_coef_optimizer.step()
+                if ent_coef_optimizer is not None:
+                    ent_coef_optimizer.step()
 
                 if self.critic_target is not None and self._n_updates % self.target_update_interval == 0:
                     polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
