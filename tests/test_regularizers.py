@@ -12,6 +12,7 @@ from sb3_simplified_q.common.regularizers import (
     feature_dot_abs_mean,
     ntk_gram_penalty,
     ntk_penalty,
+    off_diagonal_gram_product,
     off_diagonal_gram_sums,
     uniform_log_density,
 )
@@ -310,17 +311,29 @@ def test_symmetric_off_diagonal_sum_per_leading_index(shape):
     np.testing.assert_allclose(found.numpy(), expected, rtol=1e-10)
 
 
-def test_gram_sums_of_a_view_of_rows_equal_those_of_a_copy():
-    """The rows of the critics' features, as the heads pass them (a strided view): one product per member, no copy."""
+@pytest.mark.parametrize("start", [5, 2], ids=["n-by-n", "d-by-d"])
+def test_gram_sums_of_a_view_of_rows_equal_those_of_a_copy(start):
+    """
+    The rows of the critics' features, as the heads pass them (a strided view): one product per member, no copy, in
+    both spaces (7 rows <= 8 columns: ``n x n``; 10 rows > 8 columns: ``d x d``).
+    """
     th.manual_seed(0)
     features = th.randn(2, 12, 8, dtype=th.float64)
-    view = features[:, 5:]  # 7 rows <= 8 columns: the n x n space
+    view = features[:, start:]
     assert _rows_of_a_larger_block(view) and not _rows_of_a_larger_block(view.contiguous())
     sums, saved = off_diagonal_gram_sums(view)
     sums_copy, saved_copy = off_diagonal_gram_sums(view.contiguous())
+    assert len(saved) == (2 if start == 5 else 3)
     th.testing.assert_close(sums, sums_copy)
-    th.testing.assert_close(saved[1], saved_copy[1])
+    for found, expected in zip(saved[1:], saved_copy[1:]):
+        th.testing.assert_close(found, expected)
     expected = [((view[i] @ view[i].T).fill_diagonal_(0) ** 2).sum() for i in range(2)]
     th.testing.assert_close(sums, th.stack(expected))
-    grad = add_off_diagonal_gram_gradient(saved, th.tensor([1.0, -2.0], dtype=th.float64))
-    th.testing.assert_close(grad, add_off_diagonal_gram_gradient(saved_copy, th.tensor([1.0, -2.0], dtype=th.float64)))
+    grad_sums = th.tensor([1.0, -2.0], dtype=th.float64)
+    grad = add_off_diagonal_gram_gradient(saved, grad_sums)
+    th.testing.assert_close(grad, add_off_diagonal_gram_gradient(saved_copy, grad_sums))
+    by_autograd = view.detach().requires_grad_()
+    sums_by_hand = th.stack([((z @ z.T).fill_diagonal_(0) ** 2).sum() for z in by_autograd])
+    (expected_grad,) = th.autograd.grad((sums_by_hand * grad_sums).sum(), by_autograd)
+    th.testing.assert_close(grad, expected_grad)
+    th.testing.assert_close(off_diagonal_gram_product(saved) * 4 * grad_sums[:, None, None], expected_grad)

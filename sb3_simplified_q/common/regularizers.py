@@ -85,10 +85,14 @@ def off_diagonal_gram_sums(z: th.Tensor) -> tuple[th.Tensor, tuple[th.Tensor, ..
             gram = z @ z.transpose(-1, -2)  # (..., n, n)
         gram.diagonal(dim1=-2, dim2=-1).zero_()  # the off-diagonal entries alone: no difference of large sums
         return _squared_sums(gram, wide), (z.to(gram.dtype), gram)
-    z = z.contiguous()
-    gram = z.transpose(-1, -2) @ z  # (..., d, d)
+    if _rows_of_a_larger_block(z):  # (per member, as above)
+        gram = _member_products([(z[i].T, z[i]) for i in range(z.shape[0])])  # (members, d, d)
+    else:
+        z = z.contiguous()
+        gram = z.transpose(-1, -2) @ z  # (..., d, d)
     compute = z.to(gram.dtype)  # the product's dtype: bfloat16 under autocast
-    squared_norms = (compute.to(wide) ** 2).sum(dim=-1)  # (..., n)
+    # (one pass in the sums' dtype: no float32 copy of the rows, no pass for the squares)
+    squared_norms = th.linalg.vector_norm(compute, dim=-1, dtype=wide).square()  # (..., n)
     return _squared_sum_of(gram, wide) - (squared_norms**2).sum(dim=-1), (compute, gram, squared_norms)
 
 
@@ -138,11 +142,14 @@ def off_diagonal_gram_product(saved: tuple[th.Tensor, ...]) -> th.Tensor:
     :return: A tensor of ``z``'s shape
     """
     compute, gram, *rest = saved
-    if not rest and _rows_of_a_larger_block(compute):  # (G - diag G) z per member: no copy of the rows
-        return _member_products([(gram[i], compute[i]) for i in range(compute.shape[0])])
-    if not rest:  # G without its diagonal
-        return gram @ compute
-    return (compute @ gram).addcmul_(compute, rest[0].unsqueeze(-1).to(compute.dtype), value=-1)
+    if _rows_of_a_larger_block(compute):  # per member: no copy of the rows
+        pairs = [(compute[i], gram[i]) if rest else (gram[i], compute[i]) for i in range(compute.shape[0])]
+        product = _member_products(pairs)
+    else:
+        product = compute @ gram if rest else gram @ compute
+    if not rest:  # (G - diag G) z
+        return product
+    return product.addcmul_(compute, rest[0].unsqueeze(-1).to(compute.dtype), value=-1)
 
 
 def add_off_diagonal_gram_gradient(
