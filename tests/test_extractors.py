@@ -1,9 +1,12 @@
+import copy
+
 import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
 
 from sb3_simplified_q import SimplifiedQ
+from sb3_simplified_q.common import extractors
 from sb3_simplified_q.common.datasets import DemoDataset, Episode, write_robomimic_hdf5
 from sb3_simplified_q.common.extractors import (
     ImageDictExtractor,
@@ -300,8 +303,12 @@ def test_encoder_runs_channels_last_with_the_values_of_the_standard_layout():
         th.testing.assert_close(encoder(images.contiguous(memory_format=th.channels_last)), reference, rtol=1e-5, atol=1e-6)
 
 
-def test_low_precision_encoder_is_autocast_without_weight_casts():
-    """The bf16 copy of a frozen encoder gives autocast's latents bit for bit and follows changes of the weights."""
+def test_low_precision_encoder_is_autocast_without_weight_casts(monkeypatch):
+    """
+    The bf16 copy of a frozen encoder gives autocast's latents bit for bit (with the unfused convolutions: the fused
+    ones round differently, see below) and follows changes of the weights.
+    """
+    monkeypatch.setattr(extractors, "_HAS_FUSED_CONVOLUTION", False)
     extractor = ImageDictExtractor(SPACE, encoder_mode="random", **SMALL_ENCODER)
     with pytest.raises(ValueError, match="low-precision"):
         extractor.low_precision_encoder("image")
@@ -321,3 +328,36 @@ def test_low_precision_encoder_is_autocast_without_weight_casts():
         expected = extractor.encoders["image"](images.float() / 255.0).float()
     assert extractor.low_precision_encoder("image") is not low
     th.testing.assert_close(extractor._encode("image", images), expected, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("dtype", [th.float32, th.bfloat16])
+def test_fused_convolutions_give_the_encoders_latents(dtype):
+    """
+    Without gradients on CPU the encoder runs oneDNN's fused convolutions (ReLU and residual add in the convolution's
+    pass): float32 gives the unfused latents up to float rounding, bfloat16 within its rounding (a few 1e-3 here, where
+    the latents are about 0.1); with gradients, under autocast or in another dtype it keeps the unfused modules.
+    """
+    if not extractors._HAS_FUSED_CONVOLUTION:
+        pytest.skip("oneDNN's fused convolutions are not in this PyTorch build")
+    th.manual_seed(0)
+    encoder = copy.deepcopy(ImageEncoder((3, 64, 64))).to(dtype)
+    images = th.rand(6, 3, 64, 64).to(dtype)
+    with th.no_grad():
+        assert extractors._fused_inference(images.contiguous(memory_format=th.channels_last), encoder.cnn[0].weight)
+        fused = encoder(images).float()
+        unfused = encoder.mlp(encoder.cnn(images.contiguous(memory_format=th.channels_last))).float()
+        float_reference = copy.deepcopy(encoder).float()(images.float()) if dtype != th.float32 else unfused
+    tolerance = dict(rtol=1e-5, atol=1e-6) if dtype == th.float32 else dict(rtol=0, atol=5e-3)
+    th.testing.assert_close(fused, unfused, **tolerance)
+    if dtype == th.bfloat16:  # (no further from float32 than the unfused bf16 latents)
+        assert (fused - float_reference).abs().max() <= 1.5 * (unfused - float_reference).abs().max()
+    weight = encoder.cnn[0].weight
+    assert not extractors._fused_inference(images.contiguous(memory_format=th.channels_last), weight)  # gradients
+    with th.no_grad():
+        with th.autocast("cpu", dtype=th.bfloat16):
+            assert not extractors._fused_inference(images, weight)
+        other = th.float64 if dtype == th.float32 else th.float32
+        assert not extractors._fused_inference(images.to(other), weight)
+    trained = encoder(images)  # the unfused modules, with a graph
+    assert trained.requires_grad
+    th.testing.assert_close(trained.detach().float(), unfused)

@@ -86,7 +86,70 @@ class ImageEncoder(nn.Module):
         :param images: Float images in [0, 1], ``(B, C, H, W)``
         :return: Latents ``(B, latent_dim)``
         """
-        return self.mlp(self.cnn(images.contiguous(memory_format=th.channels_last)))
+        images = images.contiguous(memory_format=th.channels_last)
+        if _fused_inference(images, self.cnn[0].weight):
+            return self.mlp(self._fused_cnn(images))
+        return self.mlp(self.cnn(images))
+
+    def _fused_cnn(self, images: th.Tensor) -> th.Tensor:
+        """
+        ``cnn`` without gradients through oneDNN's fused convolutions: each block's ``relu(conv1(.))`` and ``x + conv2(.)``
+        in the convolution's own pass, the add written into the stage's output, and the last ReLU in the last add's
+        pass (the same latents up to rounding: the sums are rounded once; measured on the bf16 copy, 320 images of
+        64x64, one thread: 26.7 against 35.3 ms).
+        """
+        layers = list(self.cnn)
+        x = images
+        n_stages = (len(layers) - 2) // 2
+        for stage in range(n_stages):
+            stem, block = layers[2 * stage], layers[2 * stage + 1]
+            x = _convolution(stem, x)  # (a new tensor: the block's add may overwrite it)
+            hidden = _convolution(block.conv1, th.relu(x), "relu")
+            last = stage == n_stages - 1  # (the ReLU before the flatten, in the last add's pass)
+            x = th.ops.mkldnn._convolution_pointwise_.binary(
+                x, hidden, *_convolution_args(block.conv2), "add", None, "relu" if last else None, [], None
+            )
+        return x.flatten(start_dim=1)
+
+
+def _convolution_args(conv: nn.Conv2d) -> tuple[Any, ...]:
+    """The weight, bias and geometry of a convolution, as oneDNN's fused convolution takes them."""
+    return conv.weight, conv.bias, list(conv.padding), list(conv.stride), list(conv.dilation), conv.groups
+
+
+def _convolution(conv: nn.Conv2d, x: th.Tensor, attr: str = "none") -> th.Tensor:
+    """``conv(x)``, then the pointwise ``attr`` (``"relu"``) in the same pass (oneDNN)."""
+    return th.ops.mkldnn._convolution_pointwise(x, *_convolution_args(conv), attr, [], "")
+
+
+def _has_fused_convolution() -> bool:
+    """Whether oneDNN's fused convolutions are in this PyTorch build."""
+    try:
+        mkldnn = th.ops.mkldnn
+        return bool(th.backends.mkldnn.is_available() and hasattr(mkldnn, "_convolution_pointwise_"))
+    except (AttributeError, RuntimeError):
+        return False
+
+
+_HAS_FUSED_CONVOLUTION = _has_fused_convolution()
+
+
+def _fused_inference(images: th.Tensor, weight: th.Tensor) -> bool:
+    """
+    Whether ``ImageEncoder`` takes the fused convolutions: on CPU, without gradients, outside autocast (which would
+    cast the inputs of the unfused convolutions only), with images in the weights' dtype (float32 or bfloat16), in
+    channels-last layout.
+    """
+    grad = th.is_grad_enabled() and (images.requires_grad or weight.requires_grad)
+    return (
+        _HAS_FUSED_CONVOLUTION
+        and images.device.type == "cpu"
+        and not grad
+        and not th.is_autocast_enabled("cpu")
+        and images.dtype == weight.dtype
+        and images.dtype in (th.float32, th.bfloat16)
+        and images.dim() == 4
+    )
 
 
 def save_encoder(path: str | os.PathLike, encoder: ImageEncoder, metadata: dict[str, Any] | None = None) -> None:
