@@ -16,7 +16,8 @@ Gradient updates per second of the learners, measured in one run so that the rat
     of its pair form; the latent cache's encoding of one frame in float32 and in bf16 (``mixed_precision="bf16"``),
     alone and per frame in a batch of 60 (an attempt's frames, as the queued insertion encodes them).
 [e] kernels: PyTorch's bf16 tanh vs tanh through float32; a bf16 critic layer + ReLU as baddbmm then relu vs oneDNN's
-    fused product; the image encoder in the standard layout vs channels-last.
+    fused product; the image encoder in the standard layout vs channels-last; the encoder's modules vs its fused
+    convolutions (no gradients: a frozen encoder's inference), float32 and its bf16 copy.
 
 The script calls ``keep_freed_memory`` first; ``--default-allocator`` leaves glibc malloc's defaults (run it both ways
 to compare: malloc's state cannot be reset within one process). Elsewhere only ``train()`` is timed (sampling
@@ -32,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import copy
 import os
 import tempfile
 import time
@@ -461,17 +463,34 @@ def kernel_lines(repeats: int) -> list[str]:
     encoder, standard = ImageEncoder((3, 64, 64)).eval(), ImageEncoder((3, 64, 64)).eval()
     standard.cnn.to(memory_format=th.contiguous_format)
     images = th.rand(5, 3, 64, 64)
+    channels_last = images.contiguous(memory_format=th.channels_last)
     times = {}
     with th.no_grad():
         for dtype in (None, th.bfloat16):
             with th.autocast("cpu", dtype or th.float32, enabled=dtype is not None):
                 times[dtype, "standard"] = best_seconds(lambda: standard.mlp(standard.cnn(images)), repeats, 10)
-                times[dtype, "channels-last"] = best_seconds(lambda: encoder(images), repeats, 10)
+                times[dtype, "channels-last"] = best_seconds(lambda: encoder.mlp(encoder.cnn(channels_last)), repeats, 10)
     lines.append(
-        "ImageEncoder on 5 images, standard / channels-last: "
+        "ImageEncoder on 5 images (the modules), standard / channels-last: "
         + ", ".join(
             f"{name} {1e3 * times[dtype, 'standard']:.2f} / {1e3 * times[dtype, 'channels-last']:.2f} ms"
             for dtype, name in ((None, "fp32"), (th.bfloat16, "bf16 autocast"))
+        )
+    )
+    # without gradients the encoder takes oneDNN's fused convolutions (ImageEncoder._fused_cnn); a frozen encoder under
+    # bf16 runs its bf16 copy; 320 images are an insertion batch of the latent cache (64 frames and 4 shifts of each)
+    batch = th.rand(320, 3, 64, 64).contiguous(memory_format=th.channels_last)
+    fused_times = []
+    with th.no_grad():
+        for model in (encoder, copy.deepcopy(encoder).to(th.bfloat16)):
+            x = batch.to(model.cnn[0].weight.dtype)
+            modules = best_seconds(lambda m=model, x=x: m.mlp(m.cnn(x)), repeats, 2)
+            fused_times.append((modules, best_seconds(lambda m=model, x=x: m(x), repeats, 2)))
+    lines.append(
+        "ImageEncoder on 320 images, channels-last, the modules / the fused convolutions: "
+        + ", ".join(
+            f"{name} {1e3 * modules:.1f} / {1e3 * fused:.1f} ms"
+            for (modules, fused), name in zip(fused_times, ("fp32", "bf16 copy"))
         )
     )
     return lines
