@@ -182,8 +182,15 @@ def test_main_job_and_resume(tmp_path):
     argv = ["--out", str(out), "--demos", demos, "--n-demos", "2", "--offline-steps", "4", "--eval-episodes", "1"]
     argv += ["--no-progress", "--checkpoint-freq", "30", "--threads", "1", "--eval-every", "1", "--diag-freq", "20"]
     summary = main_job.main([*argv, "--episodes", "1"])
-    for name in ("model.zip", "model_offline.zip", "config.json", "episodes.csv", "learning_curve.png", "eval_curve.png",
-                 "training_diagnostics.png"):
+    for name in (
+        "model.zip",
+        "model_offline.zip",
+        "config.json",
+        "episodes.csv",
+        "learning_curve.png",
+        "eval_curve.png",
+        "training_diagnostics.png",
+    ):
         assert os.path.isfile(out / name), name
     assert json.loads((out / "summary.json").read_text()) == summary
     assert summary["env_id"] == "VacuumGraspState-v0" and summary["env_kwargs"] == {"obs_mode": "state"}
