@@ -337,8 +337,8 @@ def test_fused_convolutions_give_the_encoders_latents(dtype):
     pass): float32 gives the unfused latents up to float rounding, bfloat16 within its rounding (a few 1e-3 here, where
     the latents are about 0.1); with gradients, under autocast or in another dtype it keeps the unfused modules.
     """
-    if not extractors._HAS_FUSED_CONVOLUTION:
-        pytest.skip("oneDNN's fused convolutions are not in this PyTorch build")
+    if dtype not in extractors._FUSED_CONVOLUTION_DTYPES:
+        pytest.skip(f"oneDNN's fused convolutions do not run {dtype} here")
     th.manual_seed(0)
     encoder = copy.deepcopy(ImageEncoder((3, 64, 64))).to(dtype)
     images = th.rand(6, 3, 64, 64).to(dtype)

@@ -122,23 +122,27 @@ def _convolution(conv: nn.Conv2d, x: th.Tensor, attr: str = "none") -> th.Tensor
     return th.ops.mkldnn._convolution_pointwise(x, *_convolution_args(conv), attr, [], "")
 
 
-def _has_fused_convolution() -> bool:
-    """Whether oneDNN's fused convolutions are in this PyTorch build."""
+def _has_fused_convolution(dtype: th.dtype) -> bool:
+    """Whether oneDNN's fused convolutions are in this PyTorch build and run ``dtype`` on this CPU."""
     try:
         mkldnn = th.ops.mkldnn
-        return bool(th.backends.mkldnn.is_available() and hasattr(mkldnn, "_convolution_pointwise_"))
+        in_build = th.backends.mkldnn.is_available() and hasattr(mkldnn, "_convolution_pointwise_")
+        return bool(in_build and (dtype == th.float32 or mkldnn._is_mkldnn_bf16_supported()))
     except (AttributeError, RuntimeError):
         return False
 
 
-_HAS_FUSED_CONVOLUTION = _has_fused_convolution()
+#: The dtypes the encoder's fused convolutions run in here (``_fused_inference``)
+_FUSED_CONVOLUTION_DTYPES = tuple(dtype for dtype in (th.float32, th.bfloat16) if _has_fused_convolution(dtype))
+#: Whether ``ImageEncoder`` may take them at all
+_HAS_FUSED_CONVOLUTION = bool(_FUSED_CONVOLUTION_DTYPES)
 
 
 def _fused_inference(images: th.Tensor, weight: th.Tensor) -> bool:
     """
     Whether ``ImageEncoder`` takes the fused convolutions: on CPU, without gradients, outside autocast (which would
-    cast the inputs of the unfused convolutions only), with images in the weights' dtype (float32 or bfloat16), in
-    channels-last layout.
+    cast the inputs of the unfused convolutions only), with images in the weights' dtype (float32, or bfloat16 where
+    oneDNN runs it), in channels-last layout.
     """
     grad = th.is_grad_enabled() and (images.requires_grad or weight.requires_grad)
     return (
@@ -147,7 +151,7 @@ def _fused_inference(images: th.Tensor, weight: th.Tensor) -> bool:
         and not grad
         and not th.is_autocast_enabled("cpu")
         and images.dtype == weight.dtype
-        and images.dtype in (th.float32, th.bfloat16)
+        and images.dtype in _FUSED_CONVOLUTION_DTYPES
         and images.dim() == 4
     )
 
