@@ -335,13 +335,14 @@ def test_fused_convolutions_give_the_encoders_latents(dtype):
     """
     Without gradients on CPU the encoder runs oneDNN's fused convolutions (ReLU and residual add in the convolution's
     pass): float32 gives the unfused latents up to float rounding, bfloat16 within its rounding (a few 1e-3 here, where
-    the latents are about 0.1); with gradients, under autocast or in another dtype it keeps the unfused modules.
+    the latents are about 0.1); with gradients, under autocast, in another dtype or for a small batch it keeps the
+    unfused modules.
     """
     if dtype not in extractors._FUSED_CONVOLUTION_DTYPES:
         pytest.skip(f"oneDNN's fused convolutions do not run {dtype} here")
     th.manual_seed(0)
     encoder = copy.deepcopy(ImageEncoder((3, 64, 64))).to(dtype)
-    images = th.rand(6, 3, 64, 64).to(dtype)
+    images = th.rand(extractors.FUSED_CONVOLUTION_MIN_BATCH, 3, 64, 64).to(dtype)
     with th.no_grad():
         assert extractors._fused_inference(images.contiguous(memory_format=th.channels_last), encoder.cnn[0].weight)
         fused = encoder(images).float()
@@ -358,6 +359,7 @@ def test_fused_convolutions_give_the_encoders_latents(dtype):
             assert not extractors._fused_inference(images, weight)
         other = th.float64 if dtype == th.float32 else th.float32
         assert not extractors._fused_inference(images.to(other), weight)
+        assert not extractors._fused_inference(images[:-1].contiguous(memory_format=th.channels_last), weight)
     trained = encoder(images)  # the unfused modules, with a graph
     assert trained.requires_grad
     th.testing.assert_close(trained.detach().float(), unfused)

@@ -136,13 +136,17 @@ def _has_fused_convolution(dtype: th.dtype) -> bool:
 _FUSED_CONVOLUTION_DTYPES = tuple(dtype for dtype in (th.float32, th.bfloat16) if _has_fused_convolution(dtype))
 #: Whether ``ImageEncoder`` may take them at all
 _HAS_FUSED_CONVOLUTION = bool(_FUSED_CONVOLUTION_DTYPES)
+#: Batches of at least this many images take the fused convolutions (below, their calls cost more than the passes they
+#: save: measured on the bf16 copy, one thread, 1 image 1.07 against 0.91 ms, 8 images 1.59 / 1.65, 16 images 2.15 /
+#: 2.37, 64 images 5.5 / 6.3 ms; float32 alike): acting, one frame at a time, keeps the modules
+FUSED_CONVOLUTION_MIN_BATCH = 16
 
 
 def _fused_inference(images: th.Tensor, weight: th.Tensor) -> bool:
     """
     Whether ``ImageEncoder`` takes the fused convolutions: on CPU, without gradients, outside autocast (which would
     cast the inputs of the unfused convolutions only), with images in the weights' dtype (float32, or bfloat16 where
-    oneDNN runs it), in channels-last layout.
+    oneDNN runs it), in channels-last layout, in batches of at least ``FUSED_CONVOLUTION_MIN_BATCH`` images.
     """
     grad = th.is_grad_enabled() and (images.requires_grad or weight.requires_grad)
     return (
@@ -153,6 +157,7 @@ def _fused_inference(images: th.Tensor, weight: th.Tensor) -> bool:
         and images.dtype == weight.dtype
         and images.dtype in _FUSED_CONVOLUTION_DTYPES
         and images.dim() == 4
+        and images.shape[0] >= FUSED_CONVOLUTION_MIN_BATCH
     )
 
 
