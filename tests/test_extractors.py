@@ -308,7 +308,7 @@ def test_low_precision_encoder_is_autocast_without_weight_casts(monkeypatch):
     The bf16 copy of a frozen encoder gives autocast's latents bit for bit (with the unfused convolutions: the fused
     ones round differently, see below) and follows changes of the weights.
     """
-    monkeypatch.setattr(extractors, "_HAS_FUSED_CONVOLUTION", False)
+    monkeypatch.setattr(extractors, "_FUSED_CONVOLUTION_DTYPES", ())
     extractor = ImageDictExtractor(SPACE, encoder_mode="random", **SMALL_ENCODER)
     with pytest.raises(ValueError, match="low-precision"):
         extractor.low_precision_encoder("image")

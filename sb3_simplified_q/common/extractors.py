@@ -21,6 +21,8 @@ from stable_baselines3.common.preprocessing import is_image_space, is_image_spac
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
+from sb3_simplified_q.common.performance import onednn_runs
+
 ENCODER_MODES = ("e2e", "frozen", "random")
 CHECKPOINT_FORMAT = "sb3_simplified_q.image_encoder"
 CHECKPOINT_VERSION = 1
@@ -122,20 +124,10 @@ def _convolution(conv: nn.Conv2d, x: th.Tensor, attr: str = "none") -> th.Tensor
     return th.ops.mkldnn._convolution_pointwise(x, *_convolution_args(conv), attr, [], "")
 
 
-def _has_fused_convolution(dtype: th.dtype) -> bool:
-    """Whether oneDNN's fused convolutions are in this PyTorch build and run ``dtype`` on this CPU."""
-    try:
-        mkldnn = th.ops.mkldnn
-        in_build = th.backends.mkldnn.is_available() and hasattr(mkldnn, "_convolution_pointwise_")
-        return bool(in_build and (dtype == th.float32 or mkldnn._is_mkldnn_bf16_supported()))
-    except (AttributeError, RuntimeError):
-        return False
-
-
 #: The dtypes the encoder's fused convolutions run in here (``_fused_inference``)
-_FUSED_CONVOLUTION_DTYPES = tuple(dtype for dtype in (th.float32, th.bfloat16) if _has_fused_convolution(dtype))
-#: Whether ``ImageEncoder`` may take them at all
-_HAS_FUSED_CONVOLUTION = bool(_FUSED_CONVOLUTION_DTYPES)
+_FUSED_CONVOLUTION_DTYPES = tuple(
+    dtype for dtype in (th.float32, th.bfloat16) if onednn_runs("_convolution_pointwise_", dtype)
+)
 #: Batches of at least this many images take the fused convolutions (below, their calls cost more than the passes they
 #: save: measured on the bf16 copy, one thread, 1 image 1.07 against 0.91 ms, 8 images 1.59 / 1.65, 16 images 2.15 /
 #: 2.37, 64 images 5.5 / 6.3 ms; float32 alike): acting, one frame at a time, keeps the modules
@@ -150,8 +142,7 @@ def _fused_inference(images: th.Tensor, weight: th.Tensor) -> bool:
     """
     grad = th.is_grad_enabled() and (images.requires_grad or weight.requires_grad)
     return (
-        _HAS_FUSED_CONVOLUTION
-        and images.device.type == "cpu"
+        images.device.type == "cpu"
         and not grad
         and not th.is_autocast_enabled("cpu")
         and images.dtype == weight.dtype

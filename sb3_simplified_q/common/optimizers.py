@@ -151,10 +151,10 @@ class Bf16CopyAdam(th.optim.Adam):
 
     @staticmethod
     def _store_copy(param: nn.Parameter, copy: th.Tensor) -> None:
-        param.bf16_copy = (_stamp(param), copy)  # type: ignore[attr-defined]
+        param.bf16_copy = (weight_stamp(param), copy)  # type: ignore[attr-defined]
 
 
-def _stamp(param: th.Tensor) -> tuple[int, int]:
+def weight_stamp(param: th.Tensor) -> tuple[int, int]:
     """What tells a parameter's later changes apart (``load_state_dict``, new storage): its version and storage."""
     return param._version, param.data_ptr()
 
@@ -166,4 +166,4 @@ def fresh_bf16_copy(param: th.Tensor) -> th.Tensor | None:
         (else ``None``)
     """
     copy = getattr(param, "bf16_copy", None)
-    return copy[1] if copy is not None and copy[0] == _stamp(param) else None
+    return copy[1] if copy is not None and copy[0] == weight_stamp(param) else None

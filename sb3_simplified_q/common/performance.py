@@ -1,9 +1,14 @@
-"""Process-wide settings that make CPU training faster; each is opt-in, called by the scripts, never on import."""
+"""
+Process-wide settings that make CPU training faster (each opt-in, called by the scripts, never on import), and what
+this PyTorch build's oneDNN runs.
+"""
 
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
+
+import torch as th
 
 #: glibc ``mallopt`` parameters
 _M_TRIM_THRESHOLD = -1
@@ -39,3 +44,18 @@ def keep_freed_memory(enabled: bool = True, trim_threshold: int = 2**30) -> bool
         return False
     mmap_max, trim = (0, int(trim_threshold)) if enabled else (_DEFAULT_MMAP_MAX, _DEFAULT_TRIM_THRESHOLD)
     return bool(mallopt(_M_MMAP_MAX, mmap_max)) and bool(mallopt(_M_TRIM_THRESHOLD, trim))
+
+
+def onednn_runs(op: str, dtype: th.dtype) -> bool:
+    """
+    Whether oneDNN's fused operator ``th.ops.mkldnn.<op>`` is in this PyTorch build and runs ``dtype`` on this CPU.
+
+    :param op: The operator's name (``"_linear_pointwise"``, ``"_convolution_pointwise_"``)
+    :param dtype: ``torch.float32`` or ``torch.bfloat16``
+    """
+    try:
+        mkldnn = th.ops.mkldnn
+        in_build = th.backends.mkldnn.is_available() and hasattr(mkldnn, op)
+        return bool(in_build and (dtype == th.float32 or mkldnn._is_mkldnn_bf16_supported()))
+    except (AttributeError, RuntimeError):
+        return False

@@ -74,22 +74,17 @@ def off_diagonal_gram_sums(z: th.Tensor) -> tuple[th.Tensor, tuple[th.Tensor, ..
     """
     n_rows, dim = z.shape[-2], z.shape[-1]
     wide = th.promote_types(z.dtype, th.float32)  # the sums' dtype: at least float32
+    # rows of the critics' features (as the heads pass them): one product per member on its own contiguous block, no
+    # copy of the whole view; any other strided view makes the CPU products copy it again, transposed, each time: one
+    # copy here instead
+    per_member = _rows_of_a_larger_block(z)
+    if not per_member:
+        z = z.contiguous()
     if dim >= n_rows:
-        if _rows_of_a_larger_block(z):
-            # rows of the critics' features (as the heads pass them): one product per member on its own contiguous
-            # block, no copy of the whole view
-            gram = _member_products([(z[i], z[i].T) for i in range(z.shape[0])])  # (members, n, n)
-        else:
-            # (a strided view makes the CPU products copy it again, transposed, each time: one copy here instead)
-            z = z.contiguous()
-            gram = z @ z.transpose(-1, -2)  # (..., n, n)
+        gram = _products(z, z.transpose(-1, -2), per_member)  # (..., n, n)
         gram.diagonal(dim1=-2, dim2=-1).zero_()  # the off-diagonal entries alone: no difference of large sums
         return _squared_sums(gram, wide), (z.to(gram.dtype), gram)
-    if _rows_of_a_larger_block(z):  # (per member, as above)
-        gram = _member_products([(z[i].T, z[i]) for i in range(z.shape[0])])  # (members, d, d)
-    else:
-        z = z.contiguous()
-        gram = z.transpose(-1, -2) @ z  # (..., d, d)
+    gram = _products(z.transpose(-1, -2), z, per_member)  # (..., d, d)
     compute = z.to(gram.dtype)  # the product's dtype: bfloat16 under autocast
     # (one pass in the sums' dtype: no float32 copy of the rows, no pass for the squares)
     squared_norms = th.linalg.vector_norm(compute, dim=-1, dtype=wide).square()  # (..., n)
@@ -112,6 +107,11 @@ def _squared_sums(gram: th.Tensor, wide: th.dtype) -> th.Tensor:
     """``_squared_sum_of``, compiled for a large low-precision matrix on CPU."""
     large = gram.device.type == "cpu" and gram.dtype != wide and gram.numel() >= COMPILED_SUMS_MIN_NUMEL
     return SQUARED_SUMS(gram, wide) if large else _squared_sum_of(gram, wide)
+
+
+def _products(a: th.Tensor, b: th.Tensor, per_member: bool) -> th.Tensor:
+    """``a @ b``; with ``per_member``, one product per leading index (``_member_products``)."""
+    return _member_products([(a[i], b[i]) for i in range(a.shape[0])]) if per_member else a @ b
 
 
 def _member_products(pairs: list[tuple[th.Tensor, th.Tensor]]) -> th.Tensor:
@@ -142,11 +142,8 @@ def off_diagonal_gram_product(saved: tuple[th.Tensor, ...]) -> th.Tensor:
     :return: A tensor of ``z``'s shape
     """
     compute, gram, *rest = saved
-    if _rows_of_a_larger_block(compute):  # per member: no copy of the rows
-        pairs = [(compute[i], gram[i]) if rest else (gram[i], compute[i]) for i in range(compute.shape[0])]
-        product = _member_products(pairs)
-    else:
-        product = compute @ gram if rest else gram @ compute
+    per_member = _rows_of_a_larger_block(compute)  # (no copy of the rows)
+    product = _products(compute, gram, per_member) if rest else _products(gram, compute, per_member)
     if not rest:  # (G - diag G) z
         return product
     return product.addcmul_(compute, rest[0].unsqueeze(-1).to(compute.dtype), value=-1)

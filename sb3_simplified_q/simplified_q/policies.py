@@ -27,7 +27,8 @@ from torch.distributions import Normal
 from sb3_simplified_q.common.compiled import CompiledFunction
 from sb3_simplified_q.common.distributions import squashed_gaussian_log_prob
 from sb3_simplified_q.common.extractors import ImageDictExtractor
-from sb3_simplified_q.common.optimizers import Bf16CopyAdam, fresh_bf16_copy
+from sb3_simplified_q.common.optimizers import Bf16CopyAdam, fresh_bf16_copy, weight_stamp
+from sb3_simplified_q.common.performance import onednn_runs
 from sb3_simplified_q.common.regularizers import (
     add_off_diagonal_gram_gradient,
     off_diagonal_gram_product,
@@ -128,7 +129,7 @@ class EnsembleLinear(nn.Module):
             return copy
         if not self._cache_casts:
             return self.weight.detach().to(th.bfloat16)
-        key = (self.weight._version, self.weight.data_ptr())
+        key = weight_stamp(self.weight)
         if self._weight_cast is None or self._weight_cast[0] != key:
             self._weight_cast = (key, self.weight.detach().to(th.bfloat16))
         return self._weight_cast[1]
@@ -301,17 +302,8 @@ def _fused_linear_relu(x: th.Tensor, weight: th.Tensor) -> bool:
     return _HAS_FUSED_LINEAR and (x.dim() == 2 or weight.shape[-1] >= FUSED_RELU_MIN_WIDTH)
 
 
-def _has_fused_linear() -> bool:
-    """Whether oneDNN's fused linear is in this PyTorch build and runs bfloat16 on this CPU."""
-    try:
-        mkldnn = th.ops.mkldnn
-        in_build = th.backends.mkldnn.is_available() and hasattr(mkldnn, "_linear_pointwise")
-        return bool(in_build and mkldnn._is_mkldnn_bf16_supported())
-    except (AttributeError, RuntimeError):
-        return False
-
-
-_HAS_FUSED_LINEAR = _has_fused_linear()
+#: Whether oneDNN's fused linear is in this PyTorch build and runs bfloat16 on this CPU
+_HAS_FUSED_LINEAR = onednn_runs("_linear_pointwise", th.bfloat16)
 
 
 #: Features of at least this many elements per member on CPU in a low-precision dtype take the heads' compiled
