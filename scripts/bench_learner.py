@@ -53,7 +53,7 @@ from sb3_simplified_q import SimplifiedQ
 from sb3_simplified_q.common.datasets import DemoDataset, Episode
 from sb3_simplified_q.common.extractors import ImageEncoder, image_policy_kwargs, save_encoder
 from sb3_simplified_q.common.latent_cache import LatentCacheReplayBuffer
-from sb3_simplified_q.common.performance import keep_freed_memory
+from sb3_simplified_q.common.performance import keep_freed_memory, native_bf16
 from sb3_simplified_q.common.regularizers import _off_diagonal_squared_sum, ntk_gram_penalty
 from sb3_simplified_q.simplified_q.policies import EnsembleLinear, _CpuBf16Tanh, make_feature_trunk
 
@@ -262,15 +262,34 @@ def main() -> None:
     parser.add_argument("--e2e-updates", type=int, default=3, help="updates timed in E2E mode (scaled to 60)")
     parser.add_argument("--skip", nargs="*", default=[], choices=["a", "b", "c", "d", "e"])
     parser.add_argument("--default-allocator", action="store_true", help="leave glibc malloc's defaults throughout")
+    parser.add_argument(
+        "--bf16",
+        choices=["auto", "on", "off"],
+        default="auto",
+        help="time the bf16 variants; auto: only where the CPU runs bf16 natively (an AVX2 CPU emulates it, ~20x slower)",
+    )
+    parser.add_argument(
+        "--block-updates", type=int, default=60, help="updates timed on the paper block (scaled to 60); fewer on a slow CPU"
+    )
     args = parser.parse_args()
+    bf16 = args.bf16 == "on" or (args.bf16 == "auto" and native_bf16("cpu"))
     th.set_num_threads(args.threads)
     allocator = not args.default_allocator and keep_freed_memory()
     print(
         f"cpu: {cpu_features()}; {args.threads} threads; load average {os.getloadavg()[0]:.1f} at start; "
         f"malloc: {'keep_freed_memory' if allocator else 'glibc defaults'}"
     )
-    fp32_rate, bf16_rate = matmul_gflops(th.float32), matmul_gflops(th.bfloat16)
-    print(f"matmul 1536x2048x2048: fp32 {fp32_rate:.0f} GFLOP/s, bf16 {bf16_rate:.0f} GFLOP/s ({bf16_rate / fp32_rate:.1f}x)")
+    fp32_rate = matmul_gflops(th.float32)
+    if bf16:
+        bf16_rate = matmul_gflops(th.bfloat16)
+        print(
+            f"matmul 1536x2048x2048: fp32 {fp32_rate:.0f} GFLOP/s, bf16 {bf16_rate:.0f} GFLOP/s ({bf16_rate / fp32_rate:.1f}x)"
+        )
+    else:
+        print(
+            f"matmul 1536x2048x2048: fp32 {fp32_rate:.0f} GFLOP/s; the bf16 variants are not timed: this CPU has no native "
+            "bf16 kernels (no AVX-512, AVX512-BF16 or AMX), PyTorch emulates bf16 here (--bf16 on times them anyway)"
+        )
     rep = args.repeats
     workdir = tempfile.mkdtemp()
     checkpoint = os.path.join(workdir, "encoder.pt")
@@ -283,21 +302,24 @@ def main() -> None:
             "SimplifiedQ": SimplifiedQ(
                 "MlpPolicy", env, batch_size=batch, policy_kwargs=dict(net_arch=width), seed=0, **PAPER
             ),
-            "SimplifiedQ-bf16": SimplifiedQ(
-                "MlpPolicy", env, batch_size=batch, policy_kwargs=dict(net_arch=width, mixed_precision="bf16"), seed=0, **PAPER
-            ),
             "SAC": SAC("MlpPolicy", env, batch_size=batch, policy_kwargs=dict(net_arch=width), seed=0),
             "CrossQ": CrossQ("MlpPolicy", env, batch_size=batch, policy_kwargs=dict(net_arch=width), seed=0),
         }
+        if bf16:
+            models["SimplifiedQ-bf16"] = SimplifiedQ(
+                "MlpPolicy", env, batch_size=batch, policy_kwargs=dict(net_arch=width, mixed_precision="bf16"), seed=0, **PAPER
+            )
         models = {name: prepared(model, 3000) for name, model in models.items()}
         times = seconds_per_update(models, dict.fromkeys(models, 50), rep)
         rates = " | ".join(f"{name} {1 / t:.0f}" for name, t in times.items())
         sq = times["SimplifiedQ"]
-        print(
-            f"[a] low-dim (obs 19, act 7), widths 256x256, batch {batch}, updates/s: {rates}; "
-            f"SimplifiedQ/SAC {times['SAC'] / sq:.2f}x, SimplifiedQ/CrossQ {times['CrossQ'] / sq:.2f}x, "
-            f"SimplifiedQ-bf16/SimplifiedQ {sq / times['SimplifiedQ-bf16']:.2f}x"
-        )
+        ratios = [f"SimplifiedQ/SAC {times['SAC'] / sq:.2f}x", f"SimplifiedQ/CrossQ {times['CrossQ'] / sq:.2f}x"]
+        if bf16:
+            ratios += [
+                f"SimplifiedQ-bf16/SAC {times['SAC'] / times['SimplifiedQ-bf16']:.2f}x",
+                f"SimplifiedQ-bf16/SimplifiedQ {sq / times['SimplifiedQ-bf16']:.2f}x",
+            ]
+        print(f"[a] low-dim (obs 19, act 7), widths 256x256, batch {batch}, updates/s: {rates}; " + ", ".join(ratios))
 
     image_env = BenchEnv(image=True)
 
@@ -322,10 +344,13 @@ def main() -> None:
         models = {
             "SAC": SAC("MultiInputPolicy", image_env, batch_size=batch, buffer_size=5000, seed=0),
             "SQ-frozen-cache-256": frozen(batch, actor_arch=(256, 256), critic_arch=(256, 256)),
-            "SQ-frozen-cache-256-bf16": frozen(batch, actor_arch=(256, 256), critic_arch=(256, 256), mixed_precision="bf16"),
             "SQ-frozen-cache-paper": frozen(batch),
-            "SQ-frozen-cache-paper-bf16": frozen(batch, mixed_precision="bf16"),
         }
+        if bf16:
+            models["SQ-frozen-cache-256-bf16"] = frozen(
+                batch, actor_arch=(256, 256), critic_arch=(256, 256), mixed_precision="bf16"
+            )
+            models["SQ-frozen-cache-paper-bf16"] = frozen(batch, mixed_precision="bf16")
         insert = {}
         for name, model in models.items():
             insert[name] = fill_online(model, 2000)
@@ -347,45 +372,58 @@ def main() -> None:
         e2e_kwargs = dict(batch_size=batch, buffer_size=5000, seed=0, **PAPER)
         models = {
             "frozen-cache": frozen(batch),
-            "frozen-cache-bf16": frozen(batch, mixed_precision="bf16"),
+            "e2e": SimplifiedQ("MultiInputPolicy", image_env, policy_kwargs=image_policy_kwargs("e2e"), **e2e_kwargs),
+        }
+        if bf16:
+            models["frozen-cache-bf16"] = frozen(batch, mixed_precision="bf16")
             # Adam's math in Adam's fused kernel, the weights cast to bf16 after each step (AdamW without weight decay:
             # the policy gives Adam alone the Bf16CopyAdam pass)
-            "frozen-cache-bf16-adam": frozen(
+            models["frozen-cache-bf16-adam"] = frozen(
                 batch, optimizer_class=th.optim.AdamW, optimizer_kwargs=dict(weight_decay=0.0), mixed_precision="bf16"
-            ),
-            "e2e": SimplifiedQ("MultiInputPolicy", image_env, policy_kwargs=image_policy_kwargs("e2e"), **e2e_kwargs),
-            "e2e-bf16": SimplifiedQ(
+            )
+            models["e2e-bf16"] = SimplifiedQ(
                 "MultiInputPolicy", image_env, policy_kwargs=image_policy_kwargs("e2e", mixed_precision="bf16"), **e2e_kwargs
-            ),
-        }
+            )
         models = {name: prepared(model, 2000) for name, model in models.items()}
-        n_updates = {"frozen-cache": 60, "frozen-cache-bf16": 60, "frozen-cache-bf16-adam": 60}
-        n_updates.update({"e2e": args.e2e_updates, "e2e-bf16": args.e2e_updates})
+        n_updates = {name: args.e2e_updates if name.startswith("e2e") else args.block_updates for name in models}
         times = seconds_per_update(models, n_updates, max(1, rep - 1))
         block = {name: 60 * t for name, t in times.items()}
-        print(
-            f"[c] paper block, 60 updates at batch {batch}, actor 64x64 tanh, twin critics 2048x2048 ReLU: "
-            f"frozen + cache {block['frozen-cache']:.1f} s fp32, {block['frozen-cache-bf16']:.1f} s bf16 "
-            f"(target: 10 s on 1 thread, 6 s on 2), {block['frozen-cache-bf16-adam']:.1f} s bf16 with Adam's fused step and "
-            "a cast of the weights (no Bf16CopyAdam); "
-            f"E2E {block['e2e']:.0f} s fp32, {block['e2e-bf16']:.0f} s bf16 (scaled from {args.e2e_updates} updates)"
-        )
+        scaled = f" (scaled from {args.block_updates} updates)" if args.block_updates != 60 else ""
+        if bf16:
+            print(
+                f"[c] paper block, 60 updates at batch {batch}, actor 64x64 tanh, twin critics 2048x2048 ReLU: "
+                f"frozen + cache {block['frozen-cache']:.1f} s fp32, {block['frozen-cache-bf16']:.1f} s bf16{scaled} "
+                f"(target: 10 s on 1 thread, 6 s on 2), {block['frozen-cache-bf16-adam']:.1f} s bf16 with Adam's fused step "
+                "and a cast of the weights (no Bf16CopyAdam); "
+                f"E2E {block['e2e']:.0f} s fp32, {block['e2e-bf16']:.0f} s bf16 (scaled from {args.e2e_updates} updates)"
+            )
+        else:
+            print(
+                f"[c] paper block, 60 updates at batch {batch}, actor 64x64 tanh, twin critics 2048x2048 ReLU: "
+                f"frozen + cache {block['frozen-cache']:.1f} s fp32{scaled} (the targets, 10 s on 1 thread and 6 s on 2, "
+                f"are for bf16); E2E {block['e2e']:.0f} s fp32 (scaled from {args.e2e_updates} updates)"
+            )
         work = 60 * paper_block_gflop()
+        floors = [f"{work / fp32_rate:.0f} s fp32"] + ([f"{work / bf16_rate:.0f} s bf16"] if bf16 else [])
+        achieved = [f"{work / block[name]:.0f}" for name in ("frozen-cache", "frozen-cache-bf16") if name in block]
         print(
             f"[c] the frozen block is {work / 1e3:.1f} TFLOP (analytic count): at the matmul rates above its floor on this "
-            f"machine is "
-            f"{work / fp32_rate:.0f} s fp32, {work / bf16_rate:.0f} s bf16; "
-            f"achieved {work / block['frozen-cache']:.0f} / {work / block['frozen-cache-bf16']:.0f} GFLOP/s"
+            f"machine is {', '.join(floors)}; achieved {' / '.join(achieved)} GFLOP/s"
         )
-        print(
-            f"[d] bf16 vs fp32 on the paper block: frozen + cache {block['frozen-cache'] / block['frozen-cache-bf16']:.2f}x "
-            f"faster, E2E {block['e2e'] / block['e2e-bf16']:.2f}x faster; "
-            f"Bf16CopyAdam vs Adam's fused step and the casts (bf16): "
-            f"{block['frozen-cache-bf16-adam'] / block['frozen-cache-bf16']:.2f}x faster"
-        )
+        if bf16:
+            print(
+                f"[d] bf16 vs fp32 on the paper block: frozen + cache "
+                f"{block['frozen-cache'] / block['frozen-cache-bf16']:.2f}x faster, "
+                f"E2E {block['e2e'] / block['e2e-bf16']:.2f}x faster; Bf16CopyAdam vs Adam's fused step and the casts (bf16): "
+                f"{block['frozen-cache-bf16-adam'] / block['frozen-cache-bf16']:.2f}x faster"
+            )
         if "c" not in args.skip:
-            shares = profile_shares(models["frozen-cache-bf16"], n_updates=5)
-            print("[c] profile of the bf16 frozen + cache update (share of CPU time): " + ", ".join(shares))
+            profiled = "frozen-cache-bf16" if bf16 else "frozen-cache"
+            shares = profile_shares(models[profiled], n_updates=5 if bf16 else 2)
+            print(
+                f"[c] profile of the {'bf16' if bf16 else 'fp32'} frozen + cache update (share of CPU time): "
+                + ", ".join(shares)
+            )
 
     if "d" not in args.skip:
         input_dim = 64 + 13 + 1 + 7
@@ -402,7 +440,7 @@ def main() -> None:
                 return _Stack(members)
 
             line = []
-            for dtype in (None, th.bfloat16):
+            for dtype in (None, th.bfloat16) if bf16 else (None,):
                 t_loop = trunk_seconds(loop, batch, input_dim, dtype, rep + 2)
                 t_batched = trunk_seconds(batched, batch, input_dim, dtype, rep + 2)
                 name = "bf16" if dtype is not None else "fp32"
@@ -414,7 +452,7 @@ def main() -> None:
             ("pair form, autograd", lambda: _off_diagonal_squared_sum(z, z)),
             ("one product", lambda: ntk_gram_penalty(z)),
         ):
-            for dtype in ("fp32", "bf16"):
+            for dtype in ("fp32", "bf16") if bf16 else ("fp32",):
                 context = th.autocast("cpu", th.bfloat16) if dtype == "bf16" else contextlib.nullcontext()
 
                 def run(penalty=penalty, context=context) -> None:
@@ -428,7 +466,7 @@ def main() -> None:
             + ", ".join(f"{name} {1e3 * t:.1f} ms" for name, t in ntk.items())
         )
         encode = {}
-        for name, mixed_precision in (("fp32", None), ("bf16 (mixed_precision)", "bf16")):
+        for name, mixed_precision in (("fp32", None), ("bf16 (mixed_precision)", "bf16"))[: 2 if bf16 else 1]:
             buffer = frozen(256, mixed_precision=mixed_precision).replay_buffer
             frame = np.zeros((1, *buffer.image_observation_space["image"].shape), np.uint8)
             encode[name] = best_seconds(lambda buffer=buffer, frame=frame: buffer.latents("image", frame), rep + 2, 10)
@@ -440,33 +478,39 @@ def main() -> None:
             + ", ".join(f"{name} {1e3 * t:.2f} ms" for name, t in encode.items())
         )
     if "e" not in args.skip:
-        print("[e] " + "; ".join(kernel_lines(rep + 2)))
+        print("[e] " + "; ".join(kernel_lines(rep + 2, bf16)))
     print(f"load average {os.getloadavg()[0]:.1f} at the end")
 
 
-def kernel_lines(repeats: int) -> list[str]:
-    """The CPU kernels the bf16 path and the encoder choose between, each against its alternative (forward passes)."""
+def kernel_lines(repeats: int, bf16: bool = True) -> list[str]:
+    """
+    The CPU kernels the bf16 path and the encoder choose between, each against its alternative (forward passes).
+
+    :param bf16: Time the bf16 kernels (else float32's alone)
+    """
     lines = []
-    x = th.randn(256, 256).bfloat16()
-    bf16_tanh = best_seconds(lambda: x.tanh(), repeats, 50)
-    via_fp32 = best_seconds(lambda: _CpuBf16Tanh.apply(x), repeats, 50)
-    lines.append(f"tanh of 256x256 bf16: bf16 kernel {1e6 * bf16_tanh:.0f} us, through float32 {1e6 * via_fp32:.0f} us")
-    layer = EnsembleLinear(2, 2048, 2048)
-    h = th.randn(2, 1536, 2048)
-    with th.no_grad(), th.autocast("cpu", th.bfloat16):
-        unfused = best_seconds(lambda: th.relu(layer(h)), repeats, 2)
-        fused = best_seconds(lambda: layer(h, relu=True), repeats, 2)
-    lines.append(
-        f"EnsembleLinear 2x2048x2048 + ReLU on 1536 rows, bf16: baddbmm then relu {1e3 * unfused:.1f} ms, "
-        f"oneDNN's fused product {1e3 * fused:.1f} ms"
-    )
+    if bf16:
+        x = th.randn(256, 256).bfloat16()
+        bf16_tanh = best_seconds(lambda: x.tanh(), repeats, 50)
+        via_fp32 = best_seconds(lambda: _CpuBf16Tanh.apply(x), repeats, 50)
+        lines.append(f"tanh of 256x256 bf16: bf16 kernel {1e6 * bf16_tanh:.0f} us, through float32 {1e6 * via_fp32:.0f} us")
+        layer = EnsembleLinear(2, 2048, 2048)
+        h = th.randn(2, 1536, 2048)
+        with th.no_grad(), th.autocast("cpu", th.bfloat16):
+            unfused = best_seconds(lambda: th.relu(layer(h)), repeats, 2)
+            fused = best_seconds(lambda: layer(h, relu=True), repeats, 2)
+        lines.append(
+            f"EnsembleLinear 2x2048x2048 + ReLU on 1536 rows, bf16: baddbmm then relu {1e3 * unfused:.1f} ms, "
+            f"oneDNN's fused product {1e3 * fused:.1f} ms"
+        )
     encoder, standard = ImageEncoder((3, 64, 64)).eval(), ImageEncoder((3, 64, 64)).eval()
     standard.cnn.to(memory_format=th.contiguous_format)
     images = th.rand(5, 3, 64, 64)
     channels_last = images.contiguous(memory_format=th.channels_last)
     times = {}
+    dtypes = (None, th.bfloat16) if bf16 else (None,)
     with th.no_grad():
-        for dtype in (None, th.bfloat16):
+        for dtype in dtypes:
             with th.autocast("cpu", dtype or th.float32, enabled=dtype is not None):
                 times[dtype, "standard"] = best_seconds(lambda: standard.mlp(standard.cnn(images)), repeats, 10)
                 times[dtype, "channels-last"] = best_seconds(lambda: encoder.mlp(encoder.cnn(channels_last)), repeats, 10)
@@ -474,7 +518,7 @@ def kernel_lines(repeats: int) -> list[str]:
         "ImageEncoder on 5 images (the modules), standard / channels-last: "
         + ", ".join(
             f"{name} {1e3 * times[dtype, 'standard']:.2f} / {1e3 * times[dtype, 'channels-last']:.2f} ms"
-            for dtype, name in ((None, "fp32"), (th.bfloat16, "bf16 autocast"))
+            for dtype, name in zip(dtypes, ("fp32", "bf16 autocast"))
         )
     )
     # without gradients the encoder takes oneDNN's fused convolutions (ImageEncoder._fused_cnn); a frozen encoder under
@@ -482,7 +526,7 @@ def kernel_lines(repeats: int) -> list[str]:
     batch = th.rand(320, 3, 64, 64).contiguous(memory_format=th.channels_last)
     fused_times = []
     with th.no_grad():
-        for model in (encoder, copy.deepcopy(encoder).to(th.bfloat16)):
+        for model in (encoder, copy.deepcopy(encoder).to(th.bfloat16))[: len(dtypes)]:
             x = batch.to(model.cnn[0].weight.dtype)
             modules = best_seconds(lambda m=model, x=x: m.mlp(m.cnn(x)), repeats, 2)
             fused_times.append((modules, best_seconds(lambda m=model, x=x: m(x), repeats, 2)))

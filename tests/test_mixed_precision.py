@@ -521,3 +521,29 @@ def test_the_critic_reads_the_optimisers_bf16_copy():
     wide = [m for m in model("bf16", qf=[1100, 1100]).critic.modules() if isinstance(m, EnsembleLinear)]
     assert [layer.weight.grad_dtype for layer in wide] == [th.float32, None]
     assert all(layer.weight.grad_dtype == th.float32 for layer in layers)
+
+
+def test_native_bf16_reads_the_device():
+    from sb3_simplified_q.common.performance import native_bf16
+
+    assert native_bf16("cpu") == th.ops.mkldnn._is_mkldnn_bf16_supported()
+    assert native_bf16(th.device("cpu")) == native_bf16("cpu")
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_bf16_warns_where_the_device_emulates_it(monkeypatch, native):
+    import warnings
+
+    from sb3_simplified_q.simplified_q import simplified_q as module
+
+    seen = []
+    monkeypatch.setattr(module, "native_bf16", lambda device: seen.append(th.device(device)) or native)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        model("bf16", qf=[32])
+        model(None, qf=[32])  # float32 never asks
+    messages = [str(w.message) for w in caught if "no native bfloat16" in str(w.message)]
+    assert seen == [th.device("cpu")]
+    assert len(messages) == (0 if native else 1)
+    if not native:
+        assert "mixed_precision=None" in messages[0] and "cpu" in messages[0]

@@ -46,6 +46,25 @@ def keep_freed_memory(enabled: bool = True, trim_threshold: int = 2**30) -> bool
     return bool(mallopt(_M_MMAP_MAX, mmap_max)) and bool(mallopt(_M_TRIM_THRESHOLD, trim))
 
 
+def native_bf16(device: th.device | str) -> bool:
+    """
+    Whether bfloat16 products run on hardware support on ``device``: a CUDA GPU with bf16 (Ampere and later), a CPU
+    for which oneDNN has bf16 kernels (AVX-512, AVX512-BF16, AMX). Elsewhere (an AVX2-only CPU) PyTorch emulates bf16:
+    a matrix product measured 0.6-1.2 GFLOP/s in bf16 against 15-29 in float32 on one thread of such a CPU.
+
+    :param device: The device the model trains on
+    """
+    device = th.device(device)
+    if device.type == "cuda":
+        return th.cuda.is_available() and th.cuda.is_bf16_supported()
+    if device.type != "cpu":
+        return True  # (not ours to judge)
+    try:
+        return bool(th.backends.mkldnn.is_available() and th.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
 def onednn_runs(op: str, dtype: th.dtype) -> bool:
     """
     Whether oneDNN's fused operator ``th.ops.mkldnn.<op>`` is in this PyTorch build and runs ``dtype`` on this CPU.
