@@ -123,6 +123,18 @@ def paper_block_gflop(batch: int = 512, width: int = 2048, input_dim: int = 64 +
     return (critic + gram + actor) / 1e9
 
 
+def counted_gflop(model) -> float:
+    """
+    Floating-point work of one update of ``model`` (GFLOP), counted by ``torch.utils.flop_counter.FlopCounterMode``
+    (its matrix products; the update runs, so the model takes one more step).
+    """
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        model.train(gradient_steps=1, batch_size=model.batch_size)
+    return counter.get_total_flops() / 1e9
+
+
 def random_episodes(space: spaces.Space, n_transitions: int, length: int = 60, seed: int = 0) -> DemoDataset:
     """Random episodes (channel-last images, as an env gives them) to fill the demo store in bulk."""
     rng = np.random.default_rng(seed)
@@ -314,6 +326,12 @@ def main() -> None:
         rates = " | ".join(f"{name} {1 / t:.0f}" for name, t in times.items())
         sq = times["SimplifiedQ"]
         ratios = [f"SimplifiedQ/SAC {times['SAC'] / sq:.2f}x", f"SimplifiedQ/CrossQ {times['CrossQ'] / sq:.2f}x"]
+        work = {name: counted_gflop(models[name]) for name in ("SimplifiedQ", "SAC")}
+        ratios.append(
+            f"counted work per update SimplifiedQ {work['SimplifiedQ']:.2f} / SAC {work['SAC']:.2f} GFLOP "
+            f"({work['SimplifiedQ'] / work['SAC']:.2f}x), achieved {work['SimplifiedQ'] / sq:.1f} / "
+            f"{work['SAC'] / times['SAC']:.1f} GFLOP/s"
+        )
         if bf16:
             ratios += [
                 f"SimplifiedQ-bf16/SAC {times['SAC'] / times['SimplifiedQ-bf16']:.2f}x",
@@ -362,9 +380,11 @@ def main() -> None:
         rates = " | ".join(f"{name} {1 / t:.1f}" for name, t in times.items())
         costs = " | ".join(f"{name} {1e3 * insert[name]:.2f}" for name in models)
         ratios = ", ".join(f"{name}/SAC {total['SAC'] / t:.1f}x" for name, t in total.items() if name != "SAC")
+        work = {name: counted_gflop(models[name]) for name in ("SAC", "SQ-frozen-cache-256")}
         print(
             f"[b] image, batch {batch}, both buffers filled through add(): updates/s {rates}; insertion ms/transition "
-            f"{costs}; per update + one insertion: {ratios} (SAC: MultiInputPolicy defaults, NatureCNN, 256x256)"
+            f"{costs}; per update + one insertion: {ratios} (SAC: MultiInputPolicy defaults, NatureCNN, 256x256); "
+            f"counted work per update SAC {work['SAC']:.2f} / SQ-frozen-cache-256 {work['SQ-frozen-cache-256']:.2f} GFLOP"
         )
 
     if "c" not in args.skip or "d" not in args.skip:

@@ -266,7 +266,7 @@ def test_cpu_bf16_linear_relu_equals_linear_then_relu(shared, width, fused_kerne
     """EnsembleLinear -> ReLU in a MixedPrecisionSequential runs as one product with the ReLU in it: the same output
     bit for bit as the layer then the ReLU, and the same gradients."""
     if fused_kernel and not policies._HAS_FUSED_LINEAR:
-        pytest.skip("this PyTorch build has no oneDNN fused linear")
+        pytest.skip("oneDNN's fused bf16 linear does not run here (not in this build, or no native bf16 on this CPU)")
     monkeypatch.setattr(policies, "_HAS_FUSED_LINEAR", fused_kernel)
     th.manual_seed(0)
     trunk = MixedPrecisionSequential(
@@ -324,7 +324,10 @@ def test_heads_with_gram_equal_heads_plus_gram_penalty(dtype, path, rows, monkey
     per_critic = th.stack([ntk_gram_penalty(reference[i, 10:]) * rows**2 for i in range(2)])
     th.testing.assert_close(sums, per_critic.detach(), rtol=2e-2 if dtype == th.bfloat16 else 1e-5, atol=1e-3)
     (per_critic * g_sums).sum().backward()
-    tolerance = dict(rtol=3e-2, atol=3e-2 * reference.grad.abs().max().item()) if dtype == th.bfloat16 else {}
+    # float32: sums of 16 to 40 products in another order than autograd's (measured up to 1.3e-5 relative on an AVX2
+    # CPU, where the default 1.3e-6 fails)
+    scale = reference.grad.abs().max().item()
+    tolerance = dict(rtol=3e-2, atol=3e-2 * scale) if dtype == th.bfloat16 else dict(rtol=1e-4, atol=1e-5 * scale)
     th.testing.assert_close(gram_grad.float(), reference.grad, **tolerance)
     assert th.all(gram_grad[:, :10] == 0)  # the rows before gram_start get none of it
     # g w^T, rounded to the features' dtype (the compiled kernel multiplies in float32, the copy's product in theirs)
