@@ -533,6 +533,18 @@ def test_native_bf16_reads_the_device():
     assert native_bf16(th.device("cpu")) == native_bf16("cpu")
 
 
+def test_onednn_runs_needs_the_op_and_for_bf16_native_kernels(monkeypatch):
+    from sb3_simplified_q.common import performance
+
+    in_build = th.backends.mkldnn.is_available() and hasattr(th.ops.mkldnn, "_linear_pointwise")
+    assert performance.onednn_runs("_linear_pointwise", th.float32) == in_build
+    assert not performance.onednn_runs("_no_such_operator", th.float32)
+    for native in (False, True):
+        monkeypatch.setattr(performance, "native_bf16", lambda device, native=native: native)
+        assert performance.onednn_runs("_linear_pointwise", th.bfloat16) == (in_build and native)
+        assert performance.onednn_runs("_linear_pointwise", th.float32) == in_build
+
+
 @pytest.mark.parametrize("native", [False, True])
 def test_bf16_warns_where_the_device_emulates_it(monkeypatch, native):
     import warnings

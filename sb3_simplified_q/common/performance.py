@@ -73,8 +73,7 @@ def onednn_runs(op: str, dtype: th.dtype) -> bool:
     :param dtype: ``torch.float32`` or ``torch.bfloat16``
     """
     try:
-        mkldnn = th.ops.mkldnn
-        in_build = th.backends.mkldnn.is_available() and hasattr(mkldnn, op)
-        return bool(in_build and (dtype == th.float32 or mkldnn._is_mkldnn_bf16_supported()))
+        in_build = th.backends.mkldnn.is_available() and hasattr(th.ops.mkldnn, op)
     except (AttributeError, RuntimeError):
         return False
+    return bool(in_build and (dtype == th.float32 or native_bf16("cpu")))

@@ -53,7 +53,8 @@ TRUNCATION_WARNING = (
 EMULATED_BF16_WARNING = (
     "mixed_precision='bf16' on {device}, which has no native bfloat16 kernels (a CPU without AVX-512, AVX512-BF16 or "
     "AMX, or a GPU before Ampere): PyTorch emulates bf16 there, and an update runs many times slower than in float32 "
-    "(about 20x on an AVX2 CPU). Use mixed_precision=None on this machine."
+    "(measured on an AVX2 CPU: matrix products about 25x, the image agent's update 6-8x). Use mixed_precision=None on "
+    "this machine."
 )
 
 
