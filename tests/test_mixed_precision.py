@@ -546,17 +546,25 @@ def test_onednn_runs_needs_the_op_and_for_bf16_native_kernels(monkeypatch):
 
 
 @pytest.mark.parametrize("native", [False, True])
-def test_bf16_warns_where_the_device_emulates_it(monkeypatch, native):
+@pytest.mark.parametrize("algo", ["simplified_q", "bc"])
+def test_bf16_warns_where_the_device_emulates_it(monkeypatch, native, algo):
     import warnings
 
-    from sb3_simplified_q.simplified_q import simplified_q as module
+    from sb3_simplified_q import BC
+    from sb3_simplified_q.common import performance
 
     seen = []
-    monkeypatch.setattr(module, "native_bf16", lambda device: seen.append(th.device(device)) or native)
+    monkeypatch.setattr(performance, "native_bf16", lambda device: seen.append(th.device(device)) or native)
+
+    def make(mixed_precision):
+        if algo == "bc":
+            return BC("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(net_arch=[32], mixed_precision=mixed_precision))
+        return model(mixed_precision, qf=[32])
+
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        model("bf16", qf=[32])
-        model(None, qf=[32])  # float32 never asks
+        make("bf16")
+        make(None)  # float32 never asks
     messages = [str(w.message) for w in caught if "no native bfloat16" in str(w.message)]
     assert seen == [th.device("cpu")]
     assert len(messages) == (0 if native else 1)

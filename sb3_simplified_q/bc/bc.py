@@ -14,6 +14,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 
 from sb3_simplified_q.bc.policies import BCPolicy, CnnBCPolicy, MultiInputBCPolicy
 from sb3_simplified_q.common.offline import DemoSource, OfflinePhaseMixin, demo_paths
+from sb3_simplified_q.common.performance import warn_if_emulated_bf16
 
 SelfBC = TypeVar("SelfBC", bound="BC")
 
@@ -109,6 +110,7 @@ class BC(OfflinePhaseMixin, OffPolicyAlgorithm):
                 DictDemoReplayBuffer if isinstance(self.observation_space, spaces.Dict) else DemoReplayBuffer
             )
         super()._setup_model()
+        warn_if_emulated_bf16(self.policy, self.device)
         self._add_demos()
 
     def train(self, gradient_steps: int, batch_size: int = 64, offline: bool = True) -> None:

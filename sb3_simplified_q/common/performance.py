@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import warnings
 
 import torch as th
 
@@ -63,6 +64,30 @@ def native_bf16(device: th.device | str) -> bool:
         return bool(th.backends.mkldnn.is_available() and th.ops.mkldnn._is_mkldnn_bf16_supported())
     except (AttributeError, RuntimeError):
         return False
+
+
+#: The warning when ``mixed_precision="bf16"`` trains on a device that only emulates bfloat16
+EMULATED_BF16_WARNING = (
+    "mixed_precision='bf16' on {device}, which has no native bfloat16 kernels (a CPU without AVX-512, AVX512-BF16 or "
+    "AMX, or a GPU before Ampere): PyTorch emulates bf16 there, and an update runs many times slower than in float32 "
+    "(measured on an AVX2 CPU: matrix products about 25x, the image agent's update 6-8x). Use mixed_precision=None on "
+    "this machine."
+)
+
+
+def warn_if_emulated_bf16(policy: th.nn.Module, device: th.device | str) -> bool:
+    """
+    Warn (``EMULATED_BF16_WARNING``) when ``policy`` asks for ``mixed_precision="bf16"`` on a device without native
+    bf16 (``native_bf16``).
+
+    :param policy: The model's policy (its ``mixed_precision`` attribute, where it has one)
+    :param device: The device the model trains on
+    :return: Whether it warned
+    """
+    emulated = getattr(policy, "mixed_precision", None) == "bf16" and not native_bf16(device)
+    if emulated:
+        warnings.warn(EMULATED_BF16_WARNING.format(device=th.device(device)), stacklevel=3)
+    return emulated
 
 
 def onednn_runs(op: str, dtype: th.dtype) -> bool:

@@ -23,7 +23,7 @@ from stable_baselines3.sac.policies import Actor
 
 from sb3_simplified_q.common.async_learning import AsyncLearningMixin
 from sb3_simplified_q.common.offline import DemoSource, OfflinePhaseMixin, demo_paths
-from sb3_simplified_q.common.performance import native_bf16
+from sb3_simplified_q.common.performance import warn_if_emulated_bf16
 from sb3_simplified_q.common.regularizers import (
     CQL_MODES,
     NTK_MODES,
@@ -48,13 +48,6 @@ SelfSimplifiedQ = TypeVar("SelfSimplifiedQ", bound="SimplifiedQ")
 TRUNCATION_WARNING = (
     "The last trajectory in the replay buffer will be truncated, see https://github.com/DLR-RM/stable-baselines3/issues/46."
     "You should use `reset_num_timesteps=False` or `optimize_memory_usage=False`to avoid that issue."
-)
-#: The warning when ``mixed_precision="bf16"`` trains on a device that only emulates bfloat16
-EMULATED_BF16_WARNING = (
-    "mixed_precision='bf16' on {device}, which has no native bfloat16 kernels (a CPU without AVX-512, AVX512-BF16 or "
-    "AMX, or a GPU before Ampere): PyTorch emulates bf16 there, and an update runs many times slower than in float32 "
-    "(measured on an AVX2 CPU: matrix products about 25x, the image agent's update 6-8x). Use mixed_precision=None on "
-    "this machine."
 )
 
 
@@ -348,8 +341,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
             super()._setup_model()
         finally:
             self.n_steps = n_steps
-        if getattr(self.policy, "mixed_precision", None) == "bf16" and not native_bf16(self.device):
-            warnings.warn(EMULATED_BF16_WARNING.format(device=self.device), stacklevel=2)
+        warn_if_emulated_bf16(self.policy, self.device)
         self._create_aliases()
         # Running statistics: torch's batch norm (running_*) and the critic's batch renormalisation (ra_*)
         stats_names = ["running_", "ra_mean", "ra_var"]
