@@ -285,6 +285,7 @@ def main() -> None:
     )
     args = parser.parse_args()
     bf16 = args.bf16 == "on" or (args.bf16 == "auto" and native_bf16("cpu"))
+    dtypes = (None, th.bfloat16) if bf16 else (None,)  # the autocast dtypes timed (None: float32)
     th.set_num_threads(args.threads)
     allocator = not args.default_allocator and keep_freed_memory()
     print(
@@ -460,7 +461,7 @@ def main() -> None:
                 return _Stack(members)
 
             line = []
-            for dtype in (None, th.bfloat16) if bf16 else (None,):
+            for dtype in dtypes:
                 t_loop = trunk_seconds(loop, batch, input_dim, dtype, rep + 2)
                 t_batched = trunk_seconds(batched, batch, input_dim, dtype, rep + 2)
                 name = "bf16" if dtype is not None else "fp32"
@@ -472,22 +473,23 @@ def main() -> None:
             ("pair form, autograd", lambda: _off_diagonal_squared_sum(z, z)),
             ("one product", lambda: ntk_gram_penalty(z)),
         ):
-            for dtype in ("fp32", "bf16") if bf16 else ("fp32",):
-                context = th.autocast("cpu", th.bfloat16) if dtype == "bf16" else contextlib.nullcontext()
+            for dtype in dtypes:
+                context = th.autocast("cpu", dtype) if dtype is not None else contextlib.nullcontext()
 
                 def run(penalty=penalty, context=context) -> None:
                     with context:
                         value = penalty().sum()
                     value.backward()
 
-                ntk[f"{name} {dtype}"] = best_seconds(run, rep + 2, 3)
+                ntk[f"{name} {'bf16' if dtype is not None else 'fp32'}"] = best_seconds(run, rep + 2, 3)
         print(
             "[d] NTK gram penalty, 2 critics x 1024 rows x 2048, forward + backward: "
             + ", ".join(f"{name} {1e3 * t:.1f} ms" for name, t in ntk.items())
         )
         encode = {}
-        for name, mixed_precision in (("fp32", None), ("bf16 (mixed_precision)", "bf16"))[: 2 if bf16 else 1]:
-            buffer = frozen(256, mixed_precision=mixed_precision).replay_buffer
+        for dtype in dtypes:
+            name = "bf16 (mixed_precision)" if dtype is not None else "fp32"
+            buffer = frozen(256, mixed_precision="bf16" if dtype is not None else None).replay_buffer
             frame = np.zeros((1, *buffer.image_observation_space["image"].shape), np.uint8)
             encode[name] = best_seconds(lambda buffer=buffer, frame=frame: buffer.latents("image", frame), rep + 2, 10)
             frames = np.repeat(frame, 60, axis=0)  # an attempt's frames, as the queued insertion encodes them
@@ -498,18 +500,18 @@ def main() -> None:
             + ", ".join(f"{name} {1e3 * t:.2f} ms" for name, t in encode.items())
         )
     if "e" not in args.skip:
-        print("[e] " + "; ".join(kernel_lines(rep + 2, bf16)))
+        print("[e] " + "; ".join(kernel_lines(rep + 2, dtypes)))
     print(f"load average {os.getloadavg()[0]:.1f} at the end")
 
 
-def kernel_lines(repeats: int, bf16: bool = True) -> list[str]:
+def kernel_lines(repeats: int, dtypes: tuple[th.dtype | None, ...] = (None, th.bfloat16)) -> list[str]:
     """
     The CPU kernels the bf16 path and the encoder choose between, each against its alternative (forward passes).
 
-    :param bf16: Time the bf16 kernels (else float32's alone)
+    :param dtypes: The autocast dtypes timed (``None``: float32; without ``torch.bfloat16``, float32's kernels alone)
     """
     lines = []
-    if bf16:
+    if th.bfloat16 in dtypes:
         x = th.randn(256, 256).bfloat16()
         bf16_tanh = best_seconds(lambda: x.tanh(), repeats, 50)
         via_fp32 = best_seconds(lambda: _CpuBf16Tanh.apply(x), repeats, 50)
@@ -528,7 +530,6 @@ def kernel_lines(repeats: int, bf16: bool = True) -> list[str]:
     images = th.rand(5, 3, 64, 64)
     channels_last = images.contiguous(memory_format=th.channels_last)
     times = {}
-    dtypes = (None, th.bfloat16) if bf16 else (None,)
     with th.no_grad():
         for dtype in dtypes:
             with th.autocast("cpu", dtype or th.float32, enabled=dtype is not None):

@@ -75,19 +75,16 @@ EMULATED_BF16_WARNING = (
 )
 
 
-def warn_if_emulated_bf16(policy: th.nn.Module, device: th.device | str) -> bool:
+def warn_if_emulated_bf16(policy: th.nn.Module, device: th.device | str) -> None:
     """
     Warn (``EMULATED_BF16_WARNING``) when ``policy`` asks for ``mixed_precision="bf16"`` on a device without native
     bf16 (``native_bf16``).
 
     :param policy: The model's policy (its ``mixed_precision`` attribute, where it has one)
     :param device: The device the model trains on
-    :return: Whether it warned
     """
-    emulated = getattr(policy, "mixed_precision", None) == "bf16" and not native_bf16(device)
-    if emulated:
+    if getattr(policy, "mixed_precision", None) == "bf16" and not native_bf16(device):
         warnings.warn(EMULATED_BF16_WARNING.format(device=th.device(device)), stacklevel=3)
-    return emulated
 
 
 def onednn_runs(op: str, dtype: th.dtype) -> bool:
