@@ -9,12 +9,13 @@ Gradient updates per second of the learners, measured in one run so that the rat
     ratios count, per update, the update plus the insertion of one transition (one update per env step, the paper's UTD).
 [c] the paper's block: 60 updates at batch 512, actor 64x64 tanh, twin 2048x2048 ReLU critics, frozen encoder + cache;
     end to end (E2E, an encoder each for actor and critic), timed over fewer updates and scaled to 60; a torch profile
-    of the bf16 update, its CPU time by op group.
+    of the bf16 update (the float32 one without native bf16), its CPU time by op group.
 [d] bf16 autocast vs float32 on the same blocks, Bf16CopyAdam (the critic's optimiser under bf16: one compiled pass
     that steps the weights and writes their bf16 copy) vs Adam's fused step and a cast of the weights, on the paper
-    block; the batched critic ensemble vs a loop over critics; the NTK gram penalty's one-product gradient vs autograd
-    of its pair form; the latent cache's encoding of one frame in float32 and in bf16 (``mixed_precision="bf16"``),
-    alone and per frame in a batch of 60 (an attempt's frames, as the queued insertion encodes them).
+    block (printed only when [c] runs, whose timings it reads); the batched critic ensemble vs a loop over critics; the
+    NTK gram penalty's one-product gradient vs autograd of its pair form; the latent cache's encoding of one frame in
+    float32 and in bf16 (``mixed_precision="bf16"``), alone and per frame in a batch of 60 (an attempt's frames, as the
+    queued insertion encodes them).
 [e] kernels: PyTorch's bf16 tanh vs tanh through float32; a bf16 critic layer + ReLU as baddbmm then relu vs oneDNN's
     fused product; the image encoder in the standard layout vs channels-last; the encoder's modules vs its fused
     convolutions (no gradients: a frozen encoder's inference), float32 and its bf16 copy.
@@ -388,7 +389,7 @@ def main() -> None:
             f"counted work per update SAC {work['SAC']:.2f} / SQ-frozen-cache-256 {work['SQ-frozen-cache-256']:.2f} GFLOP"
         )
 
-    if "c" not in args.skip or "d" not in args.skip:
+    if "c" not in args.skip:
         batch = 512
         e2e_kwargs = dict(batch_size=batch, buffer_size=5000, seed=0, **PAPER)
         models = {
@@ -431,20 +432,18 @@ def main() -> None:
             f"[c] the frozen block is {work / 1e3:.1f} TFLOP (analytic count): at the matmul rates above its floor on this "
             f"machine is {', '.join(floors)}; achieved {' / '.join(achieved)} GFLOP/s"
         )
-        if bf16:
+        if bf16 and "d" not in args.skip:  # ([d]'s comparison of the block's two precisions)
             print(
                 f"[d] bf16 vs fp32 on the paper block: frozen + cache "
                 f"{block['frozen-cache'] / block['frozen-cache-bf16']:.2f}x faster, "
                 f"E2E {block['e2e'] / block['e2e-bf16']:.2f}x faster; Bf16CopyAdam vs Adam's fused step and the casts (bf16): "
                 f"{block['frozen-cache-bf16-adam'] / block['frozen-cache-bf16']:.2f}x faster"
             )
-        if "c" not in args.skip:
-            profiled = "frozen-cache-bf16" if bf16 else "frozen-cache"
-            shares = profile_shares(models[profiled], n_updates=5 if bf16 else 2)
-            print(
-                f"[c] profile of the {'bf16' if bf16 else 'fp32'} frozen + cache update (share of CPU time): "
-                + ", ".join(shares)
-            )
+        profiled = "frozen-cache-bf16" if bf16 else "frozen-cache"
+        shares = profile_shares(models[profiled], n_updates=5 if bf16 else 2)
+        print(
+            f"[c] profile of the {'bf16' if bf16 else 'fp32'} frozen + cache update (share of CPU time): " + ", ".join(shares)
+        )
 
     if "d" not in args.skip:
         input_dim = 64 + 13 + 1 + 7
