@@ -6,6 +6,7 @@ import torch as th
 
 from sb3_simplified_q.common.regularizers import (
     _rows_of_a_larger_block,
+    _scaled_gram_gradient,
     add_off_diagonal_gram_gradient,
     cql_penalty,
     dr3_penalty,
@@ -337,3 +338,11 @@ def test_gram_sums_of_a_view_of_rows_equal_those_of_a_copy(start):
     (expected_grad,) = th.autograd.grad((sums_by_hand * grad_sums).sum(), by_autograd)
     th.testing.assert_close(grad, expected_grad)
     th.testing.assert_close(off_diagonal_gram_product(saved) * 4 * grad_sums[:, None, None], expected_grad)
+    # the path off the CPU (a tensor scale, no host sync), run here on CPU tensors: new and accumulated into out
+    th.testing.assert_close(_scaled_gram_gradient(saved, 4 * grad_sums, None), expected_grad)
+    out = th.ones_like(expected_grad)
+    assert _scaled_gram_gradient(saved, 4 * grad_sums, out) is out
+    th.testing.assert_close(out, expected_grad + 1)
+    out = th.ones_like(expected_grad)
+    assert add_off_diagonal_gram_gradient(saved, grad_sums, out=out) is out  # (the CPU path into out)
+    th.testing.assert_close(out, expected_grad + 1)

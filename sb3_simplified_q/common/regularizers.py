@@ -163,11 +163,10 @@ def add_off_diagonal_gram_gradient(
     """
     compute, gram, *rest = saved
     scale = 4 * grad_sums
-    if compute.device.type != "cpu" or out is None:
+    if compute.device.type != "cpu":
+        return _scaled_gram_gradient(saved, scale, out)
+    if out is None:
         product = off_diagonal_gram_product(saved)
-        if compute.device.type != "cpu":
-            product.mul_(scale[..., None, None])
-            return product if out is None else out.add_(product)
         # (on CPU by Python scalars: a float32 tensor would make the bfloat16 product go through a float32 copy)
         for index, value in np.ndenumerate(scale.numpy()):
             product[index].mul_(float(value))
@@ -180,6 +179,20 @@ def add_off_diagonal_gram_gradient(
             norms = rest[0][index].unsqueeze(-1).to(compute.dtype)
             out[index].addmm_(compute[index], gram[index], alpha=alpha).addcmul_(compute[index], norms, value=-alpha)
     return out
+
+
+def _scaled_gram_gradient(saved: tuple[th.Tensor, ...], scale: th.Tensor, out: th.Tensor | None) -> th.Tensor:
+    """
+    ``add_off_diagonal_gram_gradient`` off the CPU: the product scaled by a tensor, with no host sync (the CPU path
+    reads the scales as Python numbers and accumulates into ``out`` in the product itself).
+
+    :param saved: The saved tensors of ``off_diagonal_gram_sums``
+    :param scale: ``4 * grad_sums``
+    :param out: Tensor to add the gradient to in place (``None``: a new one)
+    :return: The gradient (``out`` when given)
+    """
+    product = off_diagonal_gram_product(saved).mul_(scale[..., None, None])
+    return product if out is None else out.add_(product)
 
 
 class _SymmetricOffDiagonalSquaredSum(th.autograd.Function):
