@@ -86,7 +86,9 @@ def test_a_callback_that_stops_the_run_leaves_the_completed_rollouts_their_updat
         def _on_step(self) -> bool:
             return self.rollouts < 3
 
-    model = make(async_max_lag=None)  # (the actor never waits: the learner falls behind)
+    # (the actor never waits: the learner falls behind); the goal, 11 steps away, is out of an 8-step episode's reach, so
+    # that every rollout is a whole episode of 8 steps whatever the policy does
+    model = make(env=SlowChain(n_states=12, horizon=8), async_max_lag=None)
     train = model.train
 
     def slow_train(*args, **kwargs):
