@@ -33,7 +33,6 @@ Example::
 from __future__ import annotations
 
 import argparse
-import contextlib
 import copy
 import os
 import tempfile
@@ -256,12 +255,22 @@ def _inside(event: Any, prefix: str) -> bool:
     return False
 
 
+def autocast_to(dtype: th.dtype | None) -> th.autocast:
+    """CPU autocast to ``dtype`` (``None``: disabled, float32)."""
+    return th.autocast("cpu", dtype=dtype or th.float32, enabled=dtype is not None)
+
+
+def precision_name(dtype: th.dtype | None) -> str:
+    """How the lines name an autocast dtype (``None``: float32)."""
+    return "bf16" if dtype is not None else "fp32"
+
+
 def trunk_seconds(make: Callable[[], nn.Module], batch: int, input_dim: int, dtype: th.dtype | None, repeats: int) -> float:
     """Best time of a forward + backward pass of a critic trunk."""
     trunk, x = make(), th.randn(batch, input_dim)
 
     def run() -> None:
-        with th.autocast("cpu", dtype=dtype or th.float32, enabled=dtype is not None):
+        with autocast_to(dtype):
             out = trunk(x)
         out.float().sum().backward()
 
@@ -463,7 +472,7 @@ def main() -> None:
             for dtype in dtypes:
                 t_loop = trunk_seconds(loop, batch, input_dim, dtype, rep + 2)
                 t_batched = trunk_seconds(batched, batch, input_dim, dtype, rep + 2)
-                name = "bf16" if dtype is not None else "fp32"
+                name = precision_name(dtype)
                 line.append(f"{name} loop {t_loop * 1e3:.1f} ms, batched {t_batched * 1e3:.1f} ms ({t_loop / t_batched:.2f}x)")
             print(f"[d] twin critic trunk {widths[0]}x{widths[1]}, {batch} rows, forward + backward: " + "; ".join(line))
         z = (th.randn(2, 2 * 512, 2048) * 0.1).requires_grad_(True)  # [Phi(s, a_u); Phi(s_n, a_n)] of the paper's block
@@ -473,14 +482,13 @@ def main() -> None:
             ("one product", lambda: ntk_gram_penalty(z)),
         ):
             for dtype in dtypes:
-                context = th.autocast("cpu", dtype) if dtype is not None else contextlib.nullcontext()
 
-                def run(penalty=penalty, context=context) -> None:
-                    with context:
+                def run(penalty=penalty, dtype=dtype) -> None:
+                    with autocast_to(dtype):
                         value = penalty().sum()
                     value.backward()
 
-                ntk[f"{name} {'bf16' if dtype is not None else 'fp32'}"] = best_seconds(run, rep + 2, 3)
+                ntk[f"{name} {precision_name(dtype)}"] = best_seconds(run, rep + 2, 3)
         print(
             "[d] NTK gram penalty, 2 critics x 1024 rows x 2048, forward + backward: "
             + ", ".join(f"{name} {1e3 * t:.1f} ms" for name, t in ntk.items())
@@ -531,7 +539,7 @@ def kernel_lines(repeats: int, dtypes: tuple[th.dtype | None, ...] = (None, th.b
     times = {}
     with th.no_grad():
         for dtype in dtypes:
-            with th.autocast("cpu", dtype or th.float32, enabled=dtype is not None):
+            with autocast_to(dtype):
                 times[dtype, "standard"] = best_seconds(lambda: standard.mlp(standard.cnn(images)), repeats, 10)
                 times[dtype, "channels-last"] = best_seconds(lambda: encoder.mlp(encoder.cnn(channels_last)), repeats, 10)
     lines.append(
