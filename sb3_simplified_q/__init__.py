@@ -1,8 +1,9 @@
 """sb3-simplified-q: Simplified Q and offline-to-online RL from scarce demonstrations for Stable-Baselines3."""
 
 from sb3_simplified_q.bc import BC
-from sb3_simplified_q.common.buffers import DemoReplayBuffer, DictDemoReplayBuffer
-from sb3_simplified_q.common.datasets import (
+from sb3_simplified_q.common.evaluation import evaluate_policy_success
+from sb3_simplified_q.data.buffers import DemoReplayBuffer, DictDemoReplayBuffer
+from sb3_simplified_q.data.datasets import (
     DemoDataError,
     DemoDataset,
     Episode,
@@ -11,7 +12,7 @@ from sb3_simplified_q.common.datasets import (
     record_episodes,
     write_robomimic_hdf5,
 )
-from sb3_simplified_q.common.evaluation import evaluate_policy_success
+from sb3_simplified_q.data.sources import load_demos
 from sb3_simplified_q.simplified_q import CQL, DR3, SACLN, CrossQCQL, SimplifiedQ
 
 __version__ = "0.1.0"
@@ -42,6 +43,7 @@ __all__ = [
     "SimplifiedQ",
     "__version__",
     "evaluate_policy_success",
+    "load_demos",
     "load_robomimic_hdf5",
     "record_episodes",
     "write_robomimic_hdf5",

@@ -49,7 +49,7 @@ def yaml_namespace() -> dict[str, Any]:
     its replay buffers and its feature extractors.
     """
     import sb3_simplified_q
-    from sb3_simplified_q.common import buffers
+    from sb3_simplified_q.data import buffers
 
     namespace = dict(vars(rl_zoo3.exp_manager))
     namespace.update(

@@ -18,8 +18,8 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import DictReplayBuffer
 
-from sb3_simplified_q.common.buffers import DictDemoReplayBuffer
-from sb3_simplified_q.common.datasets import DemoDataset, Episode
+from sb3_simplified_q.data.buffers import DictDemoReplayBuffer
+from sb3_simplified_q.data.datasets import DemoDataset, Episode
 
 EPISODE_LENGTH = 60
 OBS_SPACE = spaces.Dict(

@@ -50,11 +50,11 @@ from stable_baselines3.common.logger import configure
 from torch import nn
 
 from sb3_simplified_q import SimplifiedQ
-from sb3_simplified_q.common.datasets import DemoDataset, Episode
 from sb3_simplified_q.common.extractors import ImageEncoder, image_policy_kwargs, save_encoder
-from sb3_simplified_q.common.latent_cache import LatentCacheReplayBuffer
 from sb3_simplified_q.common.performance import keep_freed_memory, native_bf16
 from sb3_simplified_q.common.regularizers import _off_diagonal_squared_sum, ntk_gram_penalty
+from sb3_simplified_q.data.datasets import DemoDataset, Episode
+from sb3_simplified_q.data.latent_cache import LatentCacheReplayBuffer
 from sb3_simplified_q.simplified_q.policies import EnsembleLinear, _CpuBf16Tanh, make_feature_trunk
 
 #: The paper's update (CQL penalty, beta 0.2, 3-step returns, no target critic): what "auto" gives with demos, set here

@@ -55,6 +55,7 @@ from sb3_simplified_q.common.plotting import (
     plot_evaluations,
     plot_training_diagnostics,
 )
+from sb3_simplified_q.data.sources import source_format
 from sb3_simplified_q.envs import ensure_demos
 
 EPISODE_STEPS = 60
@@ -107,7 +108,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default="results/main_job", help="Results folder")
     parser.add_argument("--obs-mode", default="state", choices=sorted(ENVS), help="Privileged state or wrist images")
-    parser.add_argument("--demos", default=None, help="Demo file, recorded when missing (default demos/<env id>_50.hdf5)")
+    parser.add_argument(
+        "--demos",
+        default=None,
+        help="Demo file, recorded when missing (default demos/<env id>_50.hdf5), or a Minari source "
+        "(minari:<dataset id>, a dataset folder)",
+    )
     parser.add_argument("--n-demos", type=int, default=50, help="Number of demos to record when the file is missing")
     parser.add_argument("--offline-steps", type=int, default=None, help="Offline gradient steps (state 5000, image 1200)")
     parser.add_argument("--episodes", type=int, default=None, help="Online attempts of 60 steps at most (state 200, image 40)")
@@ -154,7 +160,7 @@ def train(args: argparse.Namespace, out: str) -> tuple[SimplifiedQ, dict[str, fl
         model = SimplifiedQ(
             "MultiInputPolicy",
             env,
-            demos=os.path.abspath(args.demos),  # the saved models find their demos from any folder
+            demos=os.path.abspath(args.demos) if source_format(args.demos)[0] == "hdf5" else args.demos,  # any folder
             offline_gradient_steps=args.offline_steps,
             seed=args.seed,
             **hyperparameters(args.obs_mode, args.async_learning),

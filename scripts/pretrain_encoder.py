@@ -15,9 +15,9 @@ import time
 
 import torch as th
 
-from sb3_simplified_q.common.datasets import load_robomimic_hdf5
 from sb3_simplified_q.common.extractors import save_encoder
 from sb3_simplified_q.common.hilp import pretrain_hilp
+from sb3_simplified_q.data.sources import load_demos
 
 
 def image_key_of(dataset, image_key: str | None) -> str:
@@ -33,7 +33,7 @@ def image_key_of(dataset, image_key: str | None) -> str:
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--demos", nargs="+", required=True, help="robomimic-format HDF5 file(s)")
+    parser.add_argument("--demos", nargs="+", required=True, help="Demo source(s): HDF5 files, minari:<id>, folders")
     parser.add_argument("--out", required=True, help="checkpoint to write (.pt)")
     parser.add_argument("--filter-key", default=None, help="mask/<filter> of the HDF5 to use")
     parser.add_argument("--image-key", default=None, help="observation key of the images (default: the only one)")
@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> dict:
     if args.threads is not None:
         th.set_num_threads(args.threads)
 
-    dataset = load_robomimic_hdf5(args.demos, filter_key=args.filter_key)
+    dataset = load_demos(args.demos, filter_key=args.filter_key)
     image_key = image_key_of(dataset, args.image_key)
     start = time.perf_counter()
     encoder, losses = pretrain_hilp(

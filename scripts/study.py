@@ -30,8 +30,8 @@ from sb3_simplified_q import ALGOS
 from sb3_simplified_q.common.callbacks import HeldOutEvalCallback
 from sb3_simplified_q.common.diagnostics import policy_diagnostics, sample_state_actions
 from sb3_simplified_q.common.extractors import image_policy_kwargs
-from sb3_simplified_q.common.latent_cache import LatentCacheReplayBuffer
 from sb3_simplified_q.common.performance import keep_freed_memory
+from sb3_simplified_q.data.latent_cache import LatentCacheReplayBuffer
 from sb3_simplified_q.envs import ensure_demos
 
 EVAL_SEED = 1_000_000

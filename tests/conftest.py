@@ -85,7 +85,7 @@ class ChainEnv(gym.Env):
 
 def chain_demos(env: ChainEnv, n_episodes: int = 1, action: float = 1.0):
     """Episodes of the demonstrator that always moves right with ``action``: ``n_states - 1`` steps to the goal."""
-    from sb3_simplified_q.common.datasets import DemoDataset, Episode
+    from sb3_simplified_q.data.datasets import DemoDataset, Episode
 
     n = env.n_states - 1
     obs = np.stack([env.obs(i) for i in range(n + 1)])
@@ -98,3 +98,11 @@ def chain_demos(env: ChainEnv, n_episodes: int = 1, action: float = 1.0):
         success=True,
     )
     return DemoDataset(episodes=[episode] * n_episodes)
+
+
+@pytest.fixture
+def minari_store(tmp_path, monkeypatch):
+    """Minari's local store in a temporary folder (``MINARI_DATASETS_PATH``), so tests never touch the user's."""
+    store = tmp_path / "minari_store"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(store))
+    return store

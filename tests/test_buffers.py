@@ -10,8 +10,8 @@ from stable_baselines3.common.envs import SimpleMultiObsEnv
 from stable_baselines3.common.utils import set_random_seed
 
 from sb3_simplified_q.common.augment import random_shift
-from sb3_simplified_q.common.buffers import DemoReplayBuffer, DictDemoReplayBuffer, EpisodeStore
-from sb3_simplified_q.common.datasets import DemoDataError, DemoDataset, Episode
+from sb3_simplified_q.data.buffers import DemoReplayBuffer, DictDemoReplayBuffer, EpisodeStore
+from sb3_simplified_q.data.datasets import DemoDataError, DemoDataset, Episode
 
 IMG_SHAPE = (3, 8, 8)
 ACTION_SPACE = spaces.Box(-2.0, 2.0, (2,), np.float32)

@@ -21,7 +21,6 @@ from sb3_simplified_q.common.callbacks import (
     resume_from,
     training_progress,
 )
-from sb3_simplified_q.common.datasets import record_episodes
 from sb3_simplified_q.common.diagnostics import (
     action_histograms,
     critic_diagnostics,
@@ -29,6 +28,7 @@ from sb3_simplified_q.common.diagnostics import (
     max_realisable_return,
     sample_state_actions,
 )
+from sb3_simplified_q.data.datasets import record_episodes
 
 EPISODE_LENGTH = 5
 SMALL = dict(batch_size=16, gradient_steps=3, policy_kwargs=dict(net_arch=[16, 16]))

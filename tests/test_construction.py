@@ -19,8 +19,8 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.type_aliases import TrainFrequencyUnit
 
 from sb3_simplified_q import SimplifiedQ
-from sb3_simplified_q.common.buffers import DemoReplayBuffer, DictDemoReplayBuffer
-from sb3_simplified_q.common.datasets import DemoDataset
+from sb3_simplified_q.data.buffers import DemoReplayBuffer, DictDemoReplayBuffer
+from sb3_simplified_q.data.datasets import DemoDataset
 from sb3_simplified_q.simplified_q import policies as policies_module
 from sb3_simplified_q.simplified_q import simplified_q as sq_module
 from tests.conftest import ChainEnv, DictImageEnv, chain_demos
@@ -141,7 +141,7 @@ def test_arguments_reach_the_model(tmp_path):
 
 
 def test_in_memory_and_file_demos(tmp_path):
-    from sb3_simplified_q.common.datasets import write_robomimic_hdf5
+    from sb3_simplified_q.data.datasets import write_robomimic_hdf5
 
     env = ChainEnv(n_states=3)
     demos = chain_demos(env, n_episodes=2)
@@ -478,7 +478,7 @@ def test_save_stores_the_optimisers_and_variables(ent_coef, gap, tmp_path):
 
 def test_bc_builds_its_buffer_loads_file_demos_and_passes_learn_arguments(tmp_path, monkeypatch):
     from sb3_simplified_q import BC
-    from sb3_simplified_q.common.datasets import write_robomimic_hdf5
+    from sb3_simplified_q.data.datasets import write_robomimic_hdf5
 
     env = ChainEnv(n_states=3)
     path = tmp_path / "demos.hdf5"
@@ -607,7 +607,7 @@ def test_saves_from_before_the_settings_keep_their_numbers():
 
 def test_the_latent_cache_gets_the_policy_encoder():
     from sb3_simplified_q.common.extractors import image_policy_kwargs
-    from sb3_simplified_q.common.latent_cache import LatentCacheReplayBuffer
+    from sb3_simplified_q.data.latent_cache import LatentCacheReplayBuffer
 
     kwargs = image_policy_kwargs("random", actor_arch=(8,), critic_arch=(8,), channels=(4,), hidden_dim=8, latent_dim=4)
     model = SimplifiedQ(

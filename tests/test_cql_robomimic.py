@@ -8,7 +8,7 @@ import pytest
 import torch as th
 
 from sb3_simplified_q import SimplifiedQ
-from sb3_simplified_q.common.datasets import DemoDataset, Episode
+from sb3_simplified_q.data.datasets import DemoDataset, Episode
 
 
 def make_model(**kwargs) -> SimplifiedQ:

@@ -2,13 +2,14 @@ import json
 
 import gymnasium as gym
 import h5py
+import minari
 import numpy as np
 import pytest
 from gymnasium import spaces
 from stable_baselines3.common.envs import SimpleMultiObsEnv
 
-from sb3_simplified_q.common.buffers import DictDemoReplayBuffer
-from sb3_simplified_q.common.datasets import (
+from sb3_simplified_q.data.buffers import DictDemoReplayBuffer
+from sb3_simplified_q.data.datasets import (
     DemoDataError,
     DemoDataset,
     Episode,
@@ -18,6 +19,7 @@ from sb3_simplified_q.common.datasets import (
     validate_dataset,
     write_robomimic_hdf5,
 )
+from sb3_simplified_q.data.sources import load_demos
 
 
 def assert_same_episodes(found: DemoDataset, expected: DemoDataset) -> None:
@@ -238,27 +240,127 @@ BAD_DATASETS = {
         corrupt(lambda e: setattr(e, "actions", np.zeros((5, 3), np.float32))),
         r"action dimension mismatch, expected 2",
     ),
-    "action range": (corrupt(outside), r"actions outside the action space, actions\[2\]\[1\] = 1.5"),
+    "action range": (
+        corrupt(outside),
+        r"actions outside the action space of the env, actions\[2\]\[1\] = 1.5 not in \[-1.0, 1.0\].*Nothing is clipped.*"
+        r"action_range=",
+    ),
     "nan actions": (corrupt(nan_in("actions")), r"actions: NaN or inf"),
     "inf rewards": (corrupt(nan_in("rewards", np.inf)), r"rewards: NaN or inf"),
     "nan obs": (corrupt(nan_in_obs), r"obs/vec: NaN or inf"),
+    "image shape": (
+        corrupt(set_obs("img", np.zeros((5, 3, 8, 6), np.uint8))),
+        r"obs/img: shape mismatch, expected \(3, 8, 8\).*found \(3, 8, 6\)",
+    ),
     "next obs": (corrupt(wrong_next_obs), r"next_obs/vec\[t\] differs from obs/vec\[t \+ 1\]"),
     "empty episode": (corrupt(empty_episode), r"episode 1: empty episode"),
     "empty dataset": (lambda: DemoDataset(episodes=[]), r"empty dataset"),
 }
 
 
-@pytest.mark.parametrize("case", sorted(BAD_DATASETS))
-def test_bad_datasets_are_rejected_before_loading(case, tmp_path):
+def _box(value: np.ndarray, low: float = -np.inf, high: float = np.inf) -> spaces.Box:
+    if value.dtype == np.uint8:
+        return spaces.Box(0, 255, value.shape[1:], np.uint8)
+    return spaces.Box(low, high, value.shape[1:], value.dtype)
+
+
+def write_raw_minari(dataset: DemoDataset, dataset_id: str, action_bounds: tuple[float, float] = (-np.inf, np.inf)) -> str:
+    """Write a dataset, bad or not, with minari's own writer (spaces taken from the data) and return its source."""
+    from minari.data_collector import EpisodeBuffer
+
+    buffers = []
+    for k, episode in enumerate(dataset.episodes):
+        frames = {}
+        for key, value in episode.observations.items():
+            following = episode.next_observations.get(key)
+            if following is not None and len(following) and following.shape[1:] == value.shape[1:]:
+                last = following[-1:]
+            else:
+                last = value[-1:] if len(value) else np.zeros((1, *value.shape[1:]), value.dtype)
+            frames[key] = np.concatenate([value, last])
+        length = len(episode.rewards)
+        buffers.append(
+            EpisodeBuffer(
+                id=k,
+                observations=frames,
+                actions=episode.actions,
+                rewards=episode.rewards,
+                terminations=episode.dones,
+                truncations=np.zeros(length, dtype=bool),
+                infos={"is_success": np.eye(length + 1, dtype=bool)[-1] & episode.success},
+            )
+        )
+    first = dataset.episodes[0] if dataset.episodes else make_dataset().episodes[0]
+    observation_space = spaces.Dict({key: _box(value) for key, value in first.observations.items()})
+    action_space = spaces.Box(*action_bounds, first.actions.shape[1:], np.float32)
+    minari.create_dataset_from_buffers(
+        dataset_id,
+        buffers,
+        observation_space=observation_space,
+        action_space=action_space,
+        algorithm_name="test",
+        author="test",
+        author_email="test",
+        code_permalink="test",
+        description="test",
+        data_format="hdf5",
+    )
+    return f"minari:{dataset_id}"
+
+
+def write_source(fmt: str, dataset: DemoDataset, tmp_path) -> str:
+    if fmt == "hdf5":
+        path = tmp_path / "bad.hdf5"
+        write_robomimic_hdf5(path, dataset)
+        return str(path)
+    return write_raw_minari(DemoDataset(episodes=dataset.episodes[1:]), "test/bad-v0")  # a dataset of the bad episode
+
+
+#: Not representable in Minari: one observation sequence (T + 1 frames), so next observations cannot disagree with
+#: it; minari's writer cannot store an episode of zero steps (test_minari_source_errors covers a dataset of none)
+CASES = [("hdf5", case) for case in sorted(BAD_DATASETS)] + [
+    ("minari", case) for case in sorted(BAD_DATASETS) if case not in ("next obs", "empty episode", "empty dataset")
+]
+
+
+@pytest.mark.parametrize("fmt, case", CASES)
+def test_bad_datasets_are_rejected_before_loading(fmt, case, tmp_path, minari_store):
     make, message = BAD_DATASETS[case]
-    dataset = make()
-    path = tmp_path / "bad.hdf5"
-    write_robomimic_hdf5(path, dataset)
+    source = write_source(fmt, make(), tmp_path)
     buffer = DictDemoReplayBuffer(100, OBS_SPACE, ACTION_SPACE, device="cpu")
     with pytest.raises(DemoDataError, match=message) as error:
-        buffer.add_demos(load_robomimic_hdf5(path), source=str(path))
-    assert str(path) in str(error.value)
+        buffer.add_demos(load_demos(source), source=source)
+    assert source in str(error.value)
     assert buffer.demo_size() == 0  # nothing half-loaded
+    with pytest.raises(DemoDataError, match=message):  # the same check when load_demos knows the spaces
+        load_demos(source, observation_space=OBS_SPACE, action_space=ACTION_SPACE)
+
+
+def test_minari_source_errors(tmp_path, minari_store):
+    with pytest.raises(DemoDataError, match=r"minari:test/none-v0: no dataset 'test/none-v0' in Minari's local store"):
+        load_demos("minari:test/none-v0")
+    (tmp_path / "folder").mkdir()
+    with pytest.raises(DemoDataError, match=r"not a Minari dataset folder \(expected data/metadata.json"):
+        load_demos(str(tmp_path / "folder"))
+    write_raw_minari(DemoDataset(episodes=[]), "test/empty-v0")
+    with pytest.raises(DemoDataError, match=r"minari:test/empty-v0: the Minari dataset has no episodes"):
+        load_demos("minari:test/empty-v0")
+
+
+def test_actions_in_other_units_are_rescaled_on_request(minari_store):
+    dataset = make_dataset()
+    for episode in dataset.episodes:
+        episode.actions = episode.actions * 2.0  # in [-2, 2]
+    source = write_raw_minari(dataset, "test/wide-v0", action_bounds=(-2.0, 2.0))
+    with pytest.raises(DemoDataError, match=r"the dataset declares its actions in \[\[-2. -2.\], \[2. 2.\]\].*"
+                       r"action_range=\(low, high\)"):
+        load_demos(source, observation_space=OBS_SPACE, action_space=ACTION_SPACE)
+    rescaled = load_demos(source, observation_space=OBS_SPACE, action_space=ACTION_SPACE, action_range=(-2.0, 2.0))
+    for found, expected in zip(rescaled.episodes, make_dataset().episodes):
+        np.testing.assert_allclose(found.actions, expected.actions, atol=1e-6)
+    # from a folder as well as from the store, and the success flags come from the dataset's infos
+    folder = load_demos(str(minari_store / "test" / "wide-v0"), action_range=(-2.0, 2.0))
+    assert [episode.success for episode in folder.episodes] == [True, True]
 
 
 def test_bad_files(tmp_path):

@@ -7,7 +7,6 @@ from gymnasium import spaces
 
 from sb3_simplified_q import SimplifiedQ
 from sb3_simplified_q.common import extractors
-from sb3_simplified_q.common.datasets import DemoDataset, Episode, write_robomimic_hdf5
 from sb3_simplified_q.common.extractors import (
     ImageDictExtractor,
     ImageEncoder,
@@ -16,7 +15,8 @@ from sb3_simplified_q.common.extractors import (
     save_encoder,
 )
 from sb3_simplified_q.common.hilp import FrameIndex, hilbert_value, hilp_value_loss
-from sb3_simplified_q.common.latent_cache import LatentCacheReplayBuffer
+from sb3_simplified_q.data.datasets import DemoDataset, Episode, write_robomimic_hdf5
+from sb3_simplified_q.data.latent_cache import LatentCacheReplayBuffer
 from sb3_simplified_q.simplified_q.policies import MixedPrecisionSequential
 from scripts.pretrain_encoder import main as pretrain_main
 from tests.conftest import DictImageEnv

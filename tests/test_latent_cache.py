@@ -4,10 +4,10 @@ import torch as th
 
 from sb3_simplified_q import SimplifiedQ
 from sb3_simplified_q.common.augment import random_shift
-from sb3_simplified_q.common.buffers import DictDemoReplayBuffer
-from sb3_simplified_q.common.datasets import DemoDataset, Episode
 from sb3_simplified_q.common.extractors import ImageDictExtractor, image_policy_kwargs
-from sb3_simplified_q.common.latent_cache import LatentCacheReplayBuffer
+from sb3_simplified_q.data.buffers import DictDemoReplayBuffer
+from sb3_simplified_q.data.datasets import DemoDataset, Episode
+from sb3_simplified_q.data.latent_cache import LatentCacheReplayBuffer
 from tests.conftest import DictImageEnv
 
 SMALL_ENCODER = dict(channels=(8,), hidden_dim=16, latent_dim=8)

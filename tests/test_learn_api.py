@@ -13,7 +13,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import configure
 
 from sb3_simplified_q import BC, SimplifiedQ
-from sb3_simplified_q.common.datasets import DemoDataset, Episode
+from sb3_simplified_q.data.datasets import DemoDataset, Episode
 from tests.conftest import ChainEnv, chain_demos
 
 ARGS = dict(
@@ -178,7 +178,7 @@ def test_bc_defaults_and_arguments_reach_the_model(tmp_path):
     """BC's documented defaults, and each constructor argument arrives where SB3 keeps it."""
     from stable_baselines3.common.env_util import make_vec_env
 
-    from sb3_simplified_q.common.buffers import DemoReplayBuffer
+    from sb3_simplified_q.data.buffers import DemoReplayBuffer
 
     env = ChainEnv()
     model = BC("MlpPolicy", env)

@@ -69,7 +69,7 @@ def success(model: SimplifiedQ, threshold: float = 0.0) -> bool:
 
 def wall_demos(env: ChainEnv):
     """A successful demo and a failed one that pushes against the left wall (its next state is its state) for 10 steps."""
-    from sb3_simplified_q.common.datasets import DemoDataset, Episode
+    from sb3_simplified_q.data.datasets import DemoDataset, Episode
 
     frames = np.stack([env.obs(0)] * 11)
     wall = Episode(

@@ -6,7 +6,7 @@ import torch as th
 from stable_baselines3.common.logger import configure
 
 from sb3_simplified_q import BC, SimplifiedQ
-from sb3_simplified_q.common.datasets import DemoDataError, record_episodes, write_robomimic_hdf5
+from sb3_simplified_q.data.datasets import DemoDataError, record_episodes, write_robomimic_hdf5
 from tests.conftest import DictImageEnv
 
 SMALL = dict(batch_size=16, gradient_steps=5, policy_kwargs=dict(net_arch=[16, 16]))

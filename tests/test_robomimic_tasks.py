@@ -7,9 +7,9 @@ import pytest
 from stable_baselines3.common.env_checker import check_env
 
 import sb3_simplified_q.envs
-from sb3_simplified_q.common.buffers import DictDemoReplayBuffer
-from sb3_simplified_q.common.datasets import load_robomimic_hdf5
 from sb3_simplified_q.common.evaluation import evaluate_policy_success
+from sb3_simplified_q.data.buffers import DictDemoReplayBuffer
+from sb3_simplified_q.data.datasets import load_robomimic_hdf5
 from sb3_simplified_q.envs.robomimic_tasks import MH_OPERATORS, OBS_KEYS, RobomimicDemonstrator
 
 TASKS = ("Lift", "Can", "Square")

@@ -11,8 +11,8 @@ import pytest
 
 from sb3_simplified_q import SimplifiedQ
 from sb3_simplified_q.common.callbacks import EPISODE_LOG_FIELDS
-from sb3_simplified_q.common.datasets import record_episodes
 from sb3_simplified_q.common.results import read_runs, write_summary, write_table
+from sb3_simplified_q.data.datasets import record_episodes
 from sb3_simplified_q.envs import ensure_demos
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

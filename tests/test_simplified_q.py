@@ -8,7 +8,7 @@ from stable_baselines3.common.envs import FakeImageEnv, IdentityEnv, SimpleMulti
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_simplified_q import ALGOS, BC, CQL, SimplifiedQ
-from sb3_simplified_q.common.buffers import DemoReplayBuffer, DictDemoReplayBuffer
+from sb3_simplified_q.data.buffers import DemoReplayBuffer, DictDemoReplayBuffer
 from tests.conftest import DictImageEnv
 
 SMALL = dict(batch_size=16, train_freq=1, gradient_steps=1, learning_starts=10, policy_kwargs=dict(net_arch=[16, 16]))
@@ -276,7 +276,7 @@ def test_learns_pendulum():
 
 
 def _pendulum_demos(n_episodes: int = 2):
-    from sb3_simplified_q.common.datasets import record_episodes
+    from sb3_simplified_q.data.datasets import record_episodes
 
     env = make_vec_env("Pendulum-v1", n_envs=1).envs[0]
     dataset, _ = record_episodes(env, lambda obs: np.zeros(1, dtype=np.float32), n_episodes, only_success=False)

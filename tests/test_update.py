@@ -17,7 +17,7 @@ import torch as th
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
 from sb3_simplified_q import BC, SimplifiedQ
-from sb3_simplified_q.common.datasets import DemoDataset, Episode
+from sb3_simplified_q.data.datasets import DemoDataset, Episode
 from sb3_simplified_q.simplified_q.policies import EnsembleBatchRenorm
 from tests.conftest import ChainEnv, DictImageEnv, chain_demos
 

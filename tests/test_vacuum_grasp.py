@@ -5,7 +5,7 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env
 
 import sb3_simplified_q.envs  # noqa: F401
-from sb3_simplified_q.common.datasets import load_robomimic_hdf5
+from sb3_simplified_q.data.datasets import load_robomimic_hdf5
 from sb3_simplified_q.envs import collect_demos, make_demonstrator
 from sb3_simplified_q.envs.vacuum_grasp import LIFT_HEIGHT, MAX_LINEAR_SPEED, VacuumGraspDemonstrator, VacuumGraspEnv
 

@@ -9,8 +9,8 @@ import rl_zoo3.hyperparams_opt
 from rl_zoo3 import train as zoo_train
 
 from sb3_simplified_q import ALGOS, SimplifiedQ
-from sb3_simplified_q.common.buffers import DictDemoReplayBuffer
 from sb3_simplified_q.common.callbacks import latest_checkpoint, read_episode_log
+from sb3_simplified_q.data.buffers import DictDemoReplayBuffer
 from sb3_simplified_q.envs import demo_cache, ensure_demos
 from sb3_simplified_q.zoo import (
     ExperimentManager,
@@ -68,7 +68,7 @@ def test_register_makes_the_package_known_to_the_zoo():
     assert zoo_train.ExperimentManager is ExperimentManager
     namespace = yaml_namespace()
     assert eval("DictDemoReplayBuffer", namespace) is DictDemoReplayBuffer
-    assert eval("sb3_simplified_q.common.buffers.DictDemoReplayBuffer", namespace) is DictDemoReplayBuffer
+    assert eval("sb3_simplified_q.data.buffers.DictDemoReplayBuffer", namespace) is DictDemoReplayBuffer
     assert eval("dict(activation_fn=nn.Tanh)", namespace)["activation_fn"].__name__ == "Tanh"
 
 
@@ -140,7 +140,7 @@ def test_train_each_algorithm_through_the_zoo(tmp_path, algo, state_demos):
 def test_missing_demos_are_recorded_for_the_run_and_enjoy(tmp_path):
     demos = str(tmp_path / "new" / "state_2.hdf5")
     train(tmp_path, "bc", demos=demos, params=("n_demos:2",))
-    from sb3_simplified_q.common.datasets import load_robomimic_hdf5
+    from sb3_simplified_q.data.datasets import load_robomimic_hdf5
 
     dataset = load_robomimic_hdf5(demos)
     assert dataset.num_episodes == 2 and dataset.env_args["env_name"] == ENV_ID

@@ -103,7 +103,7 @@ class BC(OfflinePhaseMixin, OffPolicyAlgorithm):
             self._setup_model()
 
     def _setup_model(self) -> None:
-        from sb3_simplified_q.common.buffers import DemoReplayBuffer, DictDemoReplayBuffer
+        from sb3_simplified_q.data.buffers import DemoReplayBuffer, DictDemoReplayBuffer
 
         if self.replay_buffer_class is None:
             self.replay_buffer_class = (

@@ -3,7 +3,7 @@
 The encoder of a policy is trained end to end (``"e2e"``, each of actor and critic with its own), loaded from a
 pretrained checkpoint and frozen (``"frozen"``, e.g. from ``scripts/pretrain_encoder.py``) or frozen at its random
 initialisation (``"random"``). A frozen encoder lets the replay buffer cache the latents of the stored images
-(``sb3_simplified_q.common.latent_cache``): the extractor then receives ``(B, latent_dim)`` latents in place of the
+(``sb3_simplified_q.data.latent_cache``): the extractor then receives ``(B, latent_dim)`` latents in place of the
 ``(B, C, H, W)`` images and passes them through.
 """
 

@@ -17,8 +17,8 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.utils import polyak_update
 
-from sb3_simplified_q.common.datasets import DemoDataset
 from sb3_simplified_q.common.extractors import ImageEncoder
+from sb3_simplified_q.data.datasets import DemoDataset
 
 
 def hilbert_value(phi_s: th.Tensor, phi_g: th.Tensor) -> th.Tensor:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import warnings
 from typing import Any, ClassVar, TypeVar
 
@@ -11,18 +10,11 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.type_aliases import MaybeCallback
 from tqdm.auto import tqdm
 
+from sb3_simplified_q.data.sources import DemoSource, demo_paths
+
 SelfOffline = TypeVar("SelfOffline", bound="OfflinePhaseMixin")
 
-DemoSource = Any  # a path, a list of paths or a ``DemoDataset``
-
-
-def demo_paths(demos: DemoSource) -> list[str] | None:
-    """The file paths of a demo source (``None`` for an in-memory dataset or no demos)."""
-    if demos is None or hasattr(demos, "episodes"):
-        return None
-    if isinstance(demos, (str, os.PathLike)):
-        return [os.fspath(demos)]
-    return [os.fspath(path) for path in demos]
+__all__ = ["DemoSource", "OfflinePhaseMixin", "demo_paths"]
 
 
 class OfflinePhaseMixin:
@@ -45,19 +37,19 @@ class OfflinePhaseMixin:
 
     def _add_demos(self) -> None:
         """Load the configured demos into the demo store of the replay buffer (validated first: all or nothing)."""
-        from sb3_simplified_q.common.datasets import load_robomimic_hdf5
+        from sb3_simplified_q.data.sources import load_demos, source_exists
 
         if self._demo_dataset is not None:
             self.replay_buffer.add_demos(self._demo_dataset, key_map=self.demo_key_map, source="<memory>")
             return
         if not self.demo_paths:
             return
-        missing = [path for path in self.demo_paths if not os.path.exists(path)]
+        missing = [path for path in self.demo_paths if not source_exists(path)]
         if missing and (self._offline_steps_done > 0 or self.num_timesteps > 0):
             # A trained model loaded where its demo files are not: it can still predict and learn online
-            warnings.warn(f"Demo file(s) {missing} not found: the loaded model starts with an empty demo store")
+            warnings.warn(f"Demo source(s) {missing} not found: the loaded model starts with an empty demo store")
             return
-        dataset = load_robomimic_hdf5(self.demo_paths, filter_key=self.demo_filter_key)
+        dataset = load_demos(self.demo_paths, filter_key=self.demo_filter_key)
         self.replay_buffer.add_demos(dataset, key_map=self.demo_key_map, source=", ".join(self.demo_paths))
 
     def _sample(self, batch_size: int, offline: bool) -> Any:

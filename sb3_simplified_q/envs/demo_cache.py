@@ -83,7 +83,9 @@ def ensure_demos(
 
     An existing file recorded on a registered env must match ``env_id`` and ``env_kwargs`` (registration keyword
     arguments included, ``render_mode`` ignored), so image demos are never used for the state mode by mistake.
-    Parallel runs (e.g. a sweep) that need the same missing file generate it once.
+    Parallel runs (e.g. a sweep) that need the same missing file generate it once. A source in another format
+    (``"minari:..."``, a dataset folder: see ``sb3_simplified_q.data.sources``) is returned as it is, never recorded;
+    it is checked against the env when it is loaded.
 
     :param path: The demo file
     :param env_id: Registered env id with a scripted demonstrator
@@ -94,9 +96,12 @@ def ensure_demos(
     :param verbose: Print what was done
     :return: The path, as a string
     """
+    from sb3_simplified_q.data.sources import source_format
     from sb3_simplified_q.envs.demonstrators import collect_demos
 
     path = os.fspath(path)
+    if source_format(path)[0] != "hdf5":
+        return path
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
     with _directory_lock(directory):

@@ -69,7 +69,7 @@ def collect_demos(
     :param only_success: Keep only episodes that end with ``info["is_success"]``
     :return: The dataset and statistics (attempts, success rate, mean length)
     """
-    from sb3_simplified_q.common.datasets import record_episodes, write_robomimic_hdf5
+    from sb3_simplified_q.data.datasets import record_episodes, write_robomimic_hdf5
 
     env = gym.make(env_id, **(env_kwargs or {}))
     try:

@@ -325,7 +325,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
             cls.__init__ = __init__  # type: ignore[method-assign]
 
     def _setup_model(self) -> None:
-        from sb3_simplified_q.common.buffers import DemoReplayBuffer, DictDemoReplayBuffer
+        from sb3_simplified_q.data.buffers import DemoReplayBuffer, DictDemoReplayBuffer
 
         if self.replay_buffer_class is None:
             self.replay_buffer_class = (
