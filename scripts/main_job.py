@@ -55,9 +55,12 @@ from sb3_simplified_q.common.plotting import (
     plot_evaluations,
     plot_training_diagnostics,
 )
+from sb3_simplified_q.data.datasets import RecordEpisodes, write_robomimic_hdf5
 from sb3_simplified_q.data.sources import source_format
 from sb3_simplified_q.envs import ensure_demos
 
+#: The online attempts of a run recorded with --record-episodes
+ONLINE_EPISODES = "online_episodes.hdf5"
 EPISODE_STEPS = 60
 #: The grasping env's action dimensions (linear and angular tool velocity, vacuum)
 DIMS = ["vx", "vy", "vz", "wx", "wy", "wz", "vacuum"]
@@ -114,6 +117,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="Demo file, recorded when missing (default demos/<env id>_50.hdf5), or a Minari source "
         "(minari:<dataset id>, a dataset folder)",
     )
+    parser.add_argument(
+        "--record-episodes",
+        action="store_true",
+        help=f"Write the online attempts (success flags included) to <out>/{ONLINE_EPISODES} (robomimic HDF5)",
+    )
     parser.add_argument("--n-demos", type=int, default=50, help="Number of demos to record when the file is missing")
     parser.add_argument("--offline-steps", type=int, default=None, help="Offline gradient steps (state 5000, image 1200)")
     parser.add_argument("--episodes", type=int, default=None, help="Online attempts of 60 steps at most (state 200, image 40)")
@@ -153,6 +161,8 @@ def train(args: argparse.Namespace, out: str) -> tuple[SimplifiedQ, dict[str, fl
     """
     checkpoints = os.path.join(out, "checkpoints")
     env = make_env(args.obs_mode, args.seed)
+    if args.record_episodes:  # every online attempt, with its success flag (scripts/export_demos.py converts it)
+        env = RecordEpisodes(env, env_kwargs=ENVS[args.obs_mode][1])
     if args.resume and os.path.isdir(checkpoints):
         model = resume_from(checkpoints, env=env)
         print(f"Resumed from {checkpoints}: {model._offline_steps_done} offline steps, {model.num_timesteps} env steps")
@@ -200,6 +210,8 @@ def train(args: argparse.Namespace, out: str) -> tuple[SimplifiedQ, dict[str, fl
         model.logger.dump(step=model.num_timesteps)  # what was recorded since the last dump (the last attempts)
     times["online_s"] = time.time() - start
     model.save(os.path.join(out, "model.zip"))
+    if args.record_episodes and env.dataset.num_episodes > 0:
+        write_robomimic_hdf5(os.path.join(out, ONLINE_EPISODES), env.dataset)
     start = time.time()
     held_out.evaluate()
     times["eval_s"] = time.time() - start
