@@ -228,6 +228,7 @@ def write_minari(
             dataset_id,
             buffers,
             env=env_spec,
+            eval_env=env_spec,
             observation_space=observation_space,
             action_space=action_space,
             algorithm_name="sb3-simplified-q export",
