@@ -6,13 +6,14 @@ import subprocess
 import sys
 
 import gymnasium as gym
+import minari
 import numpy as np
 import pytest
 
 from sb3_simplified_q import SimplifiedQ
 from sb3_simplified_q.common.callbacks import EPISODE_LOG_FIELDS
 from sb3_simplified_q.common.results import read_runs, write_summary, write_table
-from sb3_simplified_q.data.datasets import record_episodes
+from sb3_simplified_q.data.datasets import load_robomimic_hdf5, record_episodes
 from sb3_simplified_q.envs import ensure_demos
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -175,13 +176,21 @@ def test_sweep_on_a_local_ray_cluster(tmp_path, sweep_demos):
     assert os.path.isfile(tmp_path / "sweep" / "results.csv")
 
 
-def test_main_job_and_resume(tmp_path):
+def test_main_job_and_resume(tmp_path, minari_store):
     main_job = load_script("main_job")
     out = tmp_path / "main"
     demos = str(tmp_path / "state_2.hdf5")
     argv = ["--out", str(out), "--demos", demos, "--n-demos", "2", "--offline-steps", "4", "--eval-episodes", "1"]
     argv += ["--no-progress", "--checkpoint-freq", "30", "--threads", "1", "--eval-every", "1", "--diag-freq", "20"]
-    summary = main_job.main([*argv, "--episodes", "1"])
+    summary = main_job.main([*argv, "--episodes", "1", "--record-episodes"])
+    # the run's online attempt, with its success flag, exported to Minari and read back by minari
+    online = load_robomimic_hdf5(out / "online_episodes.hdf5")
+    assert online.num_episodes == 1 and online.env_args["env_name"] == "VacuumGraspState-v0"
+    export = ["--demos", str(out / "online_episodes.hdf5"), "--to", "minari", "--dataset-id", "run-v0"]
+    load_script("export_demos").main(export)
+    exported = minari.load_dataset("run-v0")
+    assert exported.total_episodes == 1 and exported.total_steps == len(online)
+    assert bool(next(exported.iterate_episodes()).infos["is_success"][-1]) == online.episodes[0].success
     for name in (
         "model.zip",
         "model_offline.zip",
