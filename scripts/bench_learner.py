@@ -16,6 +16,9 @@ Gradient updates per second of the learners, measured in one run so that the rat
     NTK gram penalty's one-product gradient vs autograd of its pair form; the latent cache's encoding of one frame in
     float32 and in bf16 (``mixed_precision="bf16"``), alone and per frame in a batch of 60 (an attempt's frames, as the
     queued insertion encodes them).
+[f] the robomimic study's updates (Lift: 19-d observations, 7-d actions), batch 256, the study's networks (actor 64x64
+    tanh, critics 256x256 ReLU): BC, CQL (target critic), Simplified Q with each CQL form (``"weighted"``, ``"margin"``,
+    the released ``"robomimic"`` form with 10 and with 3 actions per proposal), against SB3's SAC at the same widths.
 [e] kernels: PyTorch's bf16 tanh vs tanh through float32; a bf16 critic layer + ReLU as baddbmm then relu vs oneDNN's
     fused product; the image encoder in the standard layout vs channels-last; the encoder's modules vs its fused
     convolutions (no gradients: a frozen encoder's inference), float32 and its bf16 copy.
@@ -49,7 +52,7 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.logger import configure
 from torch import nn
 
-from sb3_simplified_q import SimplifiedQ
+from sb3_simplified_q import BC, CQL, SimplifiedQ
 from sb3_simplified_q.common.datasets import DemoDataset, Episode
 from sb3_simplified_q.common.extractors import ImageEncoder, image_policy_kwargs, save_encoder
 from sb3_simplified_q.common.latent_cache import LatentCacheReplayBuffer
@@ -282,7 +285,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--e2e-updates", type=int, default=3, help="updates timed in E2E mode (scaled to 60)")
-    parser.add_argument("--skip", nargs="*", default=[], choices=["a", "b", "c", "d", "e"])
+    parser.add_argument("--skip", nargs="*", default=[], choices=["a", "b", "c", "d", "e", "f"])
     parser.add_argument("--default-allocator", action="store_true", help="leave glibc malloc's defaults throughout")
     parser.add_argument(
         "--bf16",
@@ -508,7 +511,31 @@ def main() -> None:
         )
     if "e" not in args.skip:
         print("[e] " + "; ".join(kernel_lines(rep + 2, dtypes)))
+    if "f" not in args.skip:
+        print("[f] " + study_update_line(rep))
     print(f"load average {os.getloadavg()[0]:.1f} at the end")
+
+
+def study_update_line(repeats: int, batch: int = 256) -> str:
+    """Updates per second of the robomimic study's algorithms and CQL forms (block [f]), and their ratio to SAC."""
+    env = BenchEnv(image=False)
+    arch = {"net_arch": {"pi": [64, 64], "qf": [256, 256]}, "activation_fn": nn.Tanh, "critic_activation_fn": nn.ReLU}
+    study = {"batch_size": batch, "seed": 0, "ent_coef": 0.01}
+    forms = {
+        "SQ weighted": {"cql_mode": "weighted"},
+        "SQ margin": {"cql_mode": "margin"},
+        "SQ robomimic K=10": {"cql_mode": "robomimic", "cql_n_actions": 10, "cql_target_gap": 5.0},
+        "SQ robomimic K=3": {"cql_mode": "robomimic", "cql_n_actions": 3, "cql_target_gap": 5.0},
+    }
+    models = {
+        "SAC": SAC("MlpPolicy", env, batch_size=batch, seed=0, policy_kwargs={"net_arch": arch["net_arch"]}),
+        "BC": BC("MlpPolicy", env, batch_size=batch, seed=0, policy_kwargs=arch),
+        "CQL margin": CQL("MlpPolicy", env, policy_kwargs=arch, cql_alpha=1.0, n_steps=3, cql_mode="margin", **study),
+        **{name: SimplifiedQ("MlpPolicy", env, policy_kwargs=arch, **PAPER, **study, **form) for name, form in forms.items()},
+    }
+    models = {name: prepared(model, 3000) for name, model in models.items()}
+    times = seconds_per_update(models, dict.fromkeys(models, 50), repeats)
+    return "updates/s: " + " | ".join(f"{name} {1 / t:.0f} ({times['SAC'] / t:.2f}x SAC)" for name, t in times.items())
 
 
 def kernel_lines(repeats: int, dtypes: tuple[th.dtype | None, ...] = (None, th.bfloat16)) -> list[str]:

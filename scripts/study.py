@@ -27,7 +27,7 @@ from torch import nn
 
 import sb3_simplified_q.envs  # noqa: F401 - registers the envs
 from sb3_simplified_q import ALGOS
-from sb3_simplified_q.common.callbacks import HeldOutEvalCallback
+from sb3_simplified_q.common.callbacks import AtomicCheckpointCallback, HeldOutEvalCallback, list_checkpoints, resume_from
 from sb3_simplified_q.common.diagnostics import policy_diagnostics, sample_state_actions
 from sb3_simplified_q.common.extractors import image_policy_kwargs
 from sb3_simplified_q.common.latent_cache import LatentCacheReplayBuffer
@@ -66,6 +66,20 @@ def _mean2(values: list[float] | None) -> float | None:
     return None if values is None else (values[0] + values[1]) / 2
 
 
+def _last_dimension(record: dict[str, Any]) -> str:
+    """The diagnostics of the last action dimension (the gripper or the vacuum command), for the printed line."""
+    if "sign_agreement" not in record:
+        return ""
+    text = f" last: err={record['action_error'][-1]:.3f} sign={record['sign_agreement'][-1]:.2f}"
+    if "grad_mean" in record:
+        text += f" dq={record['grad_mean'][-1]:.3g}/{record['grad_magnitude'][-1]:.3g}"
+    if "bc_grad_magnitude" in record:
+        text += f" bc={record['bc_grad_magnitude'][-1]:.3g}"
+    if "cql_weight" in record:
+        text += f" cql_w={record['cql_weight']:.3g}"
+    return text
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--name", required=True, help="Name of the configuration (a column of the report)")
@@ -88,6 +102,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "latents are cached (LatentCacheReplayBuffer) and the actor and critics keep the study's widths",
     )
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument(
+        "--checkpoint",
+        default=None,
+        help="Folder of an atomic checkpoint of the offline phase, written after every offline evaluation; a run "
+        "started again with the same folder resumes after the last evaluation it recorded",
+    )
     return parser.parse_args(argv)
 
 
@@ -123,8 +143,13 @@ def main(argv: list[str] | None = None) -> None:
     env = gym.make(args.env, **env_kwargs)
     env.reset(seed=args.seed)
     eval_env = gym.make(args.env, **env_kwargs)
-    model = build_model(args, env, demos)
+    resumed = args.checkpoint is not None and bool(list_checkpoints(args.checkpoint))
+    model = resume_from(args.checkpoint, env=env) if resumed else build_model(args, env, demos)
     model.set_logger(configure(None, []))
+    checkpointer = None
+    if args.checkpoint is not None:  # saved by hand after each offline evaluation, the newest one kept
+        checkpointer = AtomicCheckpointCallback(10**12, args.checkpoint, save_replay_buffer=False, keep=1)
+        checkpointer.init_callback(model)
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     start = time.time()
 
@@ -158,12 +183,14 @@ def main(argv: list[str] | None = None) -> None:
             f"success={record['success']:.2f} p_stop={record['p_stop']:.2f} return={record['mean_return']:.1f}{extra} "
             f"q_data/pi/uniform={_fmt(record.get('q_data'))}/{_fmt(record.get('q_pi'))}/{_fmt(record.get('q_uniform'))} "
             f"ent={_fmt(record.get('ent_coef'), 3)} action_mse={_fmt(sum(record['action_error']), 3)} "
-            f"align_xy={_fmt(_mean2(record.get('grad_alignment')))} wall={record['wall_s']}s",
+            f"align_xy={_fmt(_mean2(record.get('grad_alignment')))}{_last_dimension(record)} wall={record['wall_s']}s",
             flush=True,
         )
 
     evals = sorted(set(args.offline_evals or [args.offline_steps]))
-    done = 0
+    done = model._offline_steps_done if resumed else 0  # (a resumed run's earlier evaluations are in --out)
+    if resumed:
+        print(f"[study] {args.name} seed={args.seed} resumed from {args.checkpoint} at offline={done}", flush=True)
     callback = HeldOutEvalCallback(
         eval_env,
         eval_every=args.eval_every,
@@ -174,10 +201,14 @@ def main(argv: list[str] | None = None) -> None:
     )
     callback.init_callback(model)
     for step in evals:
+        if step <= done and resumed:
+            continue
         if step > done:
             model.learn_offline(step - done) if args.algo != "bc" else model.learn(step - done)
             done = step
         callback.evaluate()
+        if checkpointer is not None:
+            checkpointer.save()
     if args.episodes > 0 and args.algo != "bc":
         model.learn(total_timesteps=10 * 60 * args.episodes, callback=callback)
         callback.evaluate()

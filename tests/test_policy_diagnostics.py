@@ -31,8 +31,8 @@ class QuadraticCritic(nn.Module):
         return th.stack([q, q + 1.0]), th.stack([actions, actions])
 
 
-def make_model(log_ent_coef: float | None = None) -> SimpleNamespace:
-    model = SimpleNamespace(policy=SimpleNamespace(actor=FixedActor()), critic=QuadraticCritic())
+def make_model(log_ent_coef: float | None = None, **attributes: object) -> SimpleNamespace:
+    model = SimpleNamespace(policy=SimpleNamespace(actor=FixedActor()), critic=QuadraticCritic(), **attributes)
     if log_ent_coef is not None:
         model.log_ent_coef = th.tensor([log_ent_coef])
     return model
@@ -50,7 +50,8 @@ def test_policy_diagnostics_by_hand():
     # data actions: agree with the critic's optimum in x for states 0 and 2, disagree for state 1; y toward the data
     # in state 0, away from it in state 1 (data y below the policy while the optimum is above), at it in state 2
     data = th.tensor([[0.9, -0.9], [0.5, 0.0], [0.0, 0.1]])
-    out = policy_diagnostics(make_model(log_ent_coef=np.log(0.25)), obs, data, n_uniform=4)
+    model = make_model(log_ent_coef=np.log(0.25), actor_bc_coef=0.5, log_cql_weight=th.tensor([np.log(3.0)]))
+    out = policy_diagnostics(model, obs, data, n_uniform=4)
     policy = obs[:, :2]
     np.testing.assert_allclose(out["action_error"], ((policy - data) ** 2).mean(dim=0).numpy(), rtol=1e-6)
     # dQ/da = -2 (p - c): x signs +, -, +; data - p signs in x: +, +, +  -> agree in states 0 and 2: 2/3
@@ -58,6 +59,15 @@ def test_policy_diagnostics_by_hand():
     np.testing.assert_allclose(out["grad_alignment"], [2 / 3, 1 / 2])
     grad = -2 * (policy - obs[:, 2:])
     np.testing.assert_allclose(out["grad_magnitude"], grad.abs().mean(dim=0).numpy(), rtol=1e-6)
+    # signed means: x gradients +1, -0.4, +0.6; y gradients -1, +0.8, 0
+    np.testing.assert_allclose(out["grad_mean"], [(1.0 - 0.4 + 0.6) / 3, (-1.0 + 0.8 + 0.0) / 3], rtol=1e-5)
+    # policy and data signs: x (0 vs +), (+ vs +), (- vs 0) -> 1/3; y (0 vs -), (+ vs 0), (+ vs +) -> 1/3
+    np.testing.assert_allclose(out["sign_agreement"], [1 / 3, 1 / 3])
+    # BC term's gradient on the action: 0.5 * mean|Q(s, pi(s))| * 2 |pi(s) - a|
+    q_pi = -((policy - obs[:, 2:]) ** 2).sum(dim=-1)
+    expected_bc = 0.5 * q_pi.abs().mean() * 2 * (policy - data).abs().mean(dim=0)
+    np.testing.assert_allclose(out["bc_grad_magnitude"], expected_bc.numpy(), rtol=1e-5)
+    assert out["cql_weight"] == pytest.approx(3.0)
     # ensemble minimum is the first critic
     assert out["q_data"] == pytest.approx((-((data - obs[:, 2:]) ** 2).sum(dim=-1)).mean().item())
     assert out["q_pi"] == pytest.approx((-((policy - obs[:, 2:]) ** 2).sum(dim=-1)).mean().item())
@@ -70,7 +80,8 @@ def test_policy_diagnostics_without_critic():
     model = SimpleNamespace(policy=SimpleNamespace(actor=FixedActor()))
     out = policy_diagnostics(model, th.zeros(2, 4), th.ones(2, 2))
     np.testing.assert_allclose(out["action_error"], [1.0, 1.0])
-    assert "grad_alignment" not in out and "ent_coef" not in out
+    assert "grad_alignment" not in out and "ent_coef" not in out and "bc_grad_magnitude" not in out
+    np.testing.assert_allclose(out["sign_agreement"], [0.0, 0.0])  # sign(0) against sign(1)
 
 
 def test_training_diagnostics_figure_from_progress_csv(tmp_path):

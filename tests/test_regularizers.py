@@ -97,6 +97,37 @@ def test_cql_weighted_by_hand():
     assert value.item() == pytest.approx(expected)
 
 
+def test_cql_margin_by_hand():
+    q_sampled = th.tensor([[2.0, -1.0], [4.0, 0.5]])  # K=2, B=2
+    sampled = th.tensor([[[0.0, 0.0], [1.0, 1.0]], [[1.0, 0.0], [0.0, 1.0]]])
+    data_actions = th.tensor([[0.0, 0.0], [0.0, 1.0]])
+    q_data = th.tensor([3.0, 1.0], requires_grad=True)
+    q_sampled.requires_grad_(True)
+    # weights: state 0: 0 and 1 - e^-1; state 1: 1 - e^-1 and 0; margin 2
+    w = 1 - math.exp(-1)
+    excess = [2.0 - 3.0 + 0.0, -1.0 - 1.0 + 2 * w, 4.0 - 3.0 + 2 * w, 0.5 - 1.0 + 0.0]  # (k, b) = 00, 01, 10, 11
+    expected = sum(max(e, 0.0) for e in excess) / 4
+    value = cql_penalty(q_sampled, sampled, q_data, data_actions, mode="margin", margin=2.0)
+    assert value.item() == pytest.approx(expected)
+    value.backward()
+    # only the proposals above their margin get a gradient (1 / (K B)); the data values get none
+    assert q_sampled.grad.tolist() == [[0.0, 0.0], [0.25, 0.0]]
+    assert q_data.grad is None or q_data.grad.abs().sum() == 0
+    # all proposals far below the data action: no penalty, no gradient (the weighted form's gradient never vanishes)
+    low = (q_sampled.detach() - 100).requires_grad_(True)
+    value = cql_penalty(low, sampled, q_data, data_actions, mode="margin", margin=2.0)
+    value.backward()
+    assert value.item() == 0.0 and low.grad.abs().sum() == 0
+    # a margin per critic broadcasts over (K, B); without a margin the hinge is at the data value
+    per_critic = cql_penalty(
+        th.stack([q_sampled, q_sampled]).detach(), sampled, th.stack([q_data, q_data]).detach(), data_actions, "margin",
+        margin=th.tensor([0.0, 2.0])[:, None, None],
+    )
+    no_margin = cql_penalty(q_sampled.detach(), sampled, q_data.detach(), data_actions, mode="margin")
+    assert no_margin.item() == pytest.approx(max(-1.0, 0) / 4 + (4.0 - 3.0) / 4)
+    assert per_critic.item() == pytest.approx(no_margin.item() + expected)
+
+
 def test_cql_logsumexp_by_hand():
     q_sampled = th.tensor([[1.0], [3.0]])  # K=2, B=1
     sampled = th.zeros(2, 1, 2)
@@ -128,7 +159,7 @@ def test_cql_ensemble_and_gradients():
     q_sampled = th.randn(2, 3, 4, requires_grad=True)  # 2 critics, K=3, B=4
     q_data = th.randn(2, 4, requires_grad=True)
     sampled, data_actions = th.rand(3, 4, 2) * 2 - 1, th.rand(4, 2) * 2 - 1
-    for mode in ("weighted", "logsumexp", "robomimic"):
+    for mode in ("weighted", "margin", "logsumexp", "robomimic"):
         total = cql_penalty(q_sampled, sampled, q_data, data_actions, mode=mode)
         members = sum(cql_penalty(q_sampled[i], sampled, q_data[i], data_actions, mode=mode) for i in range(2))
         assert total.item() == pytest.approx(members.item(), rel=1e-5)

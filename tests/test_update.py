@@ -468,16 +468,19 @@ def test_robomimic_cql_with_policy_proposals_and_its_multiplier(action_dim, monk
     assert_gradient_matches(model, before["critic"], loss)
 
 
+@pytest.mark.parametrize("scale", ["q", "grad"])
 @pytest.mark.parametrize("n_demo", [4, 1, 0])
-def test_actor_bc_term_on_a_fixed_batch(n_demo, monkeypatch):
+def test_actor_bc_term_on_a_fixed_batch(n_demo, scale, monkeypatch):
     """
     ``actor_bc_coef``: the actor loss gains ``coef * mean|min_i Q_i(s, pi(s))| (no gradient) * mean_b sum_d (pi(s_b) -
-    a_b)**2`` over the first ``last_demo_count`` rows of the batch (the demo rows; none: no term).
+    a_b)**2`` over the first ``last_demo_count`` rows of the batch (the demo rows; none: no term); with
+    ``actor_bc_scale="grad"`` the factor is ``mean_b ||d min_i Q_i(s_b, a) / da||`` at ``a = pi(s_b)`` instead.
     """
     coef, ent_coef = 0.4, 0.2
     model = make_model(
         action_dim=2,
         actor_bc_coef=coef,
+        actor_bc_scale=scale,
         ent_coef=ent_coef,
         cql_alpha=0.0,
         ntk_coef=0.0,
@@ -492,7 +495,14 @@ def test_actor_bc_term_on_a_fixed_batch(n_demo, monkeypatch):
     q_pi = q_values(model.critic, batch.observations, actions).min(dim=0).values
     rl_loss = (ent_coef * known_log_prob(batch.observations) - q_pi).mean()
     bc = sum(((actions[b] - batch.actions[b]) ** 2).sum() for b in range(n_demo)) / max(n_demo, 1)
-    actor_loss = rl_loss + coef * q_pi.abs().mean().detach() * bc
+    if scale == "grad":
+        probe = actions.detach().requires_grad_(True)
+        (slope,) = th.autograd.grad(q_values(model.critic, batch.observations, probe).min(dim=0).values.sum(), probe)
+        factor = slope.norm(dim=-1).mean()
+        assert abs(factor.item() - q_pi.abs().mean().item()) > 1e-3  # the two scales differ on this batch
+    else:
+        factor = q_pi.abs().mean()
+    actor_loss = rl_loss + coef * factor.detach() * bc
     values = model.logger.name_to_value
     assert values["train/actor_bc_loss"] == pytest.approx(float(bc), rel=1e-5, abs=1e-8)
     assert values["train/actor_loss"] == pytest.approx(actor_loss.item(), rel=1e-4)

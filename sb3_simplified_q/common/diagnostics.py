@@ -156,9 +156,18 @@ def policy_diagnostics(model: Any, observations: Any, actions: th.Tensor, n_unif
       ``dQ/da`` at ``pi(s)`` (ensemble minimum, as the actor's loss) points toward the data action, i.e. has the
       sign of ``a - pi(s)`` (states where the two agree to 1e-3 are left out; NaN where none is left);
     - ``grad_magnitude``: per dimension, the mean ``|dQ/da|`` at ``pi(s)``;
+    - ``grad_mean``: per dimension, the signed mean ``dQ/da`` at ``pi(s)``: ``grad_mean = -grad_magnitude`` (or
+      ``+``) says the slope has one sign in every state, whatever the data action there;
+    - ``bc_grad_magnitude`` (models with ``actor_bc_coef > 0``): per dimension, the mean magnitude of the BC term's
+      gradient on the action, ``actor_bc_coef * mean|Q(s, pi(s))| * 2 |pi(s) - a|`` (``mean||dQ/da||`` in place of ``mean|Q|`` with
+      ``actor_bc_scale="grad"``), the force it sets against
+      ``dQ/da`` in the actor's loss;
+    - ``sign_agreement``: per dimension, the fraction of states where ``pi(s)`` and the data action have the same
+      sign (for a binary command such as a gripper: how often the policy gives the demo's command);
     - ``q_data``, ``q_pi``, ``q_uniform``: mean ensemble-minimum Q of the data actions, of ``pi(s)`` and of
       ``n_uniform`` uniform actions per state;
-    - ``ent_coef``: the current entropy coefficient (when the model has one).
+    - ``ent_coef``: the current entropy coefficient (when the model has one);
+    - ``cql_weight``: the CQL Lagrange multiplier (models with ``cql_target_gap``).
 
     :param model: A model of the package with ``actor`` (or ``policy.actor``) and, for the critic entries, ``critic``
     :param observations: Observations as the replay buffer gives them
@@ -170,7 +179,10 @@ def policy_diagnostics(model: Any, observations: Any, actions: th.Tensor, n_unif
     actor = model.policy.actor
     with _eval_mode(actor):
         policy_actions = actor(observations, deterministic=True)
-    result: dict[str, Any] = {"action_error": ((policy_actions - actions) ** 2).mean(dim=0).cpu().numpy()}
+    result: dict[str, Any] = {
+        "action_error": ((policy_actions - actions) ** 2).mean(dim=0).cpu().numpy(),
+        "sign_agreement": (th.sign(policy_actions) == th.sign(actions)).float().mean(dim=0).cpu().numpy(),
+    }
     critic = getattr(model, "critic", None)
     if critic is not None:
         training = critic.training
@@ -192,9 +204,15 @@ def policy_diagnostics(model: Any, observations: Any, actions: th.Tensor, n_unif
         agrees = (th.sign(grad) == th.sign(direction)) & counted
         with np.errstate(invalid="ignore", divide="ignore"):
             alignment = agrees.sum(dim=0).cpu().numpy() / counted.sum(dim=0).cpu().numpy()
+        bc_coef = float(getattr(model, "actor_bc_coef", 0.0))
+        if bc_coef > 0:
+            scale = grad.norm(dim=-1).mean() if getattr(model, "actor_bc_scale", "q") == "grad" else q_pi.detach().abs().mean()
+            bc_grad = bc_coef * scale * 2 * direction.abs()
+            result["bc_grad_magnitude"] = bc_grad.mean(dim=0).cpu().numpy()
         result.update(
             grad_alignment=alignment,
             grad_magnitude=grad.abs().mean(dim=0).cpu().numpy(),
+            grad_mean=grad.mean(dim=0).cpu().numpy(),
             q_data=q_data.mean().item(),
             q_pi=q_pi.mean().item(),
             q_uniform=q_uniform.mean().item(),
@@ -204,6 +222,9 @@ def policy_diagnostics(model: Any, observations: Any, actions: th.Tensor, n_unif
         result["ent_coef"] = float(th.exp(log_ent_coef.detach()).item())
     elif getattr(model, "ent_coef_tensor", None) is not None:
         result["ent_coef"] = float(model.ent_coef_tensor.item())
+    log_cql_weight = getattr(model, "log_cql_weight", None)
+    if log_cql_weight is not None:
+        result["cql_weight"] = float(th.exp(log_cql_weight.detach()).clamp(max=1e6).mean().item())
     return result
 
 

@@ -18,7 +18,7 @@ import torch as th
 from sb3_simplified_q.common.compiled import CompiledFunction
 
 NTK_MODES = ("gram", "cross")
-CQL_MODES = ("weighted", "logsumexp", "robomimic")
+CQL_MODES = ("weighted", "margin", "logsumexp", "robomimic")
 
 
 def ntk_penalty(phi_a: th.Tensor, phi_b: th.Tensor, mode: str = "gram") -> th.Tensor:
@@ -257,6 +257,7 @@ def cql_penalty(
     data_actions: th.Tensor,
     mode: str = "weighted",
     log_density: float | th.Tensor = 0.0,
+    margin: float | th.Tensor = 0.0,
 ) -> th.Tensor:
     """
     Conservative Q-learning penalty with actions ``a'`` sampled from a proposal ``mu`` (uniform in
@@ -275,16 +276,21 @@ def cql_penalty(
     :param sampled_actions: The sampled actions, shape ``(K, B, action_dim)``
     :param q_data: Q-values of the data actions, shape ``(..., B)``
     :param data_actions: The data actions, shape ``(B, action_dim)``
-    :param mode: ``"weighted"``, ``"logsumexp"`` or ``"robomimic"``
+    :param mode: ``"weighted"``, ``"margin"``, ``"logsumexp"`` or ``"robomimic"``
     :param log_density: ``log mu(a')`` of the sampled actions (a scalar for the uniform proposal, or
-        a tensor broadcastable to ``(K, B)``); not used by ``"weighted"``
+        a tensor broadcastable to ``(K, B)``); used by ``"logsumexp"`` and ``"robomimic"`` only
+    :param margin: The margin of ``"margin"`` in Q units (a scalar or a tensor broadcastable to ``(..., K, B)``,
+        no gradient)
     :return: Scalar penalty (summed over leading ensemble dimensions)
     """
     if mode not in CQL_MODES:
         raise ValueError(f"Unknown cql_mode {mode!r}, expected one of {CQL_MODES}")
-    if mode == "weighted":
+    if mode in ("weighted", "margin"):
         weights = 1.0 - th.exp(-((data_actions.unsqueeze(0) - sampled_actions) ** 2).sum(dim=-1))
-        return ((weights * q_sampled).mean(dim=(-1, -2))).sum()
+        if mode == "weighted":
+            return ((weights * q_sampled).mean(dim=(-1, -2))).sum()
+        excess = q_sampled - q_data.detach().unsqueeze(-2) + margin * weights
+        return th.relu(excess).mean(dim=(-1, -2)).sum()
     # "logsumexp" averages the importance weights (-log K); the released robomimic code sums them
     log_n = math.log(q_sampled.shape[-2]) if mode == "logsumexp" else 0.0
     log_integral = th.logsumexp(q_sampled - log_density, dim=-2) - log_n

@@ -104,6 +104,9 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
     :param cql_mode: ``"weighted"`` (the paper's distance-weighted penalty), ``"logsumexp"`` (CQL(H) on uniform
         actions) or ``"robomimic"`` (the released code's CQL(H): ``cql_n_actions`` uniform, ``pi(s)`` and ``pi(s')``
         actions, all evaluated at ``s`` with their importance weights, no ``-log K``)
+    :param cql_margin: The margin of ``cql_mode="margin"``, relative to the critic's scale: a proposal ``a'`` is
+        pushed down while ``Q(s, a') > Q(s, a) - cql_margin * mean|Q(s, a)| * (1 - exp(-||a - a'||**2))`` (the
+        mean over the batch, per critic, no gradient), so the bound holds whatever the reward scale
     :param cql_n_actions: Number of actions per state and per proposal for the CQL penalty (10 in the released code)
     :param cql_target_gap: Learn a Lagrange multiplier on the CQL term that holds the penalty of each critic, times
         ``cql_alpha``, at this gap (5 in the released code); ``None``: the coefficient is ``cql_alpha`` alone
@@ -123,6 +126,11 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         ``actor_bc_coef * mean|Q(s, a~)| * mean ||pi(s) - a||**2`` over the demo-store part of each batch, with
         ``pi(s)`` the deterministic action. The ``mean|Q|`` factor (no gradient) makes it independent of the reward
         scale, as TD3+BC's normalisation: ``actor_bc_coef = 1 / alpha`` of TD3+BC (0.4 for its 2.5)
+    :param actor_bc_scale: What the BC term is scaled by: ``"q"`` (``mean|Q(s, a~)|``, TD3+BC) or ``"grad"``
+        (``mean ||dQ/da||`` at ``a~``, the size of the critic's pull on the actor's actions, no gradient): with
+        ``"grad"`` the BC term's pull on ``pi(s)``, ``2 * actor_bc_coef * mean||dQ/da|| * (pi(s) - a)``, outweighs the
+        critic's wherever ``pi(s)`` is farther than about ``1 / (2 * actor_bc_coef)`` from the demo action, whatever
+        the scale of the rewards or of the critic's action slopes
     :param demos: Demonstrations: a robomimic-format HDF5 path, a list of paths or an in-memory ``DemoDataset``
     :param demo_filter_key: Filter key of the HDF5 ``mask`` group to load (e.g. ``"train"``)
     :param demo_key_map: Renames dataset observation keys to the env's keys (``{"dataset_key": "env_key"}``)
@@ -181,6 +189,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         target_entropy: str | float = "auto",
         cql_alpha: float | str = "auto",
         cql_mode: str = "weighted",
+        cql_margin: float = 0.5,
         cql_n_actions: int = 1,
         cql_target_gap: float | None = None,
         cql_weight_lr: float = 1e-3,
@@ -191,6 +200,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         target_update_interval: int = 1,
         deterministic_backup: bool = True,
         actor_bc_coef: float = 0.0,
+        actor_bc_scale: str = "q",
         demos: DemoSource = None,
         demo_filter_key: str | None = None,
         demo_key_map: dict[str, str] | None = None,
@@ -224,9 +234,11 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
             raise ValueError(f"cql_n_actions must be at least 1, got {cql_n_actions}")
         if cql_target_gap is not None and cql_alpha != "auto" and float(cql_alpha) <= 0:
             raise ValueError("cql_target_gap needs cql_alpha > 0 (the Lagrange multiplier scales the CQL penalty)")
+        if actor_bc_scale not in BC_SCALES:
+            raise ValueError(f"Unknown actor_bc_scale {actor_bc_scale!r}, expected one of {BC_SCALES}")
         if cql_mode == "robomimic" and use_sde:
             raise ValueError("cql_mode='robomimic' samples the squashed Gaussian policy: it does not support use_sde")
-        _check_coefficients(actor_bc_coef=actor_bc_coef, cql_weight_lr=cql_weight_lr)
+        _check_coefficients(actor_bc_coef=actor_bc_coef, cql_weight_lr=cql_weight_lr, cql_margin=cql_margin)
         if offline_gradient_steps < 0:
             raise ValueError(f"offline_gradient_steps must be non-negative, got {offline_gradient_steps}")
         if use_target_network != "auto" and not isinstance(use_target_network, (bool, np.bool_)):
@@ -278,12 +290,14 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         self.n_steps_setting: int | str | None = n_steps if _init_setup_model else None
         self.cql_alpha, self.ntk_coef, self.n_steps = _resolve_auto(cql_alpha, ntk_coef, n_steps, has_demos=has_demos)
         self.cql_mode = cql_mode
+        self.cql_margin = cql_margin
         self.cql_n_actions = cql_n_actions
         self.cql_target_gap = cql_target_gap
         self.cql_weight_lr = cql_weight_lr
         self.log_cql_weight: th.Tensor | None = None
         self.cql_weight_optimizer: th.optim.Adam | None = None
         self.actor_bc_coef = actor_bc_coef
+        self.actor_bc_scale = actor_bc_scale
         self.ntk_mode = ntk_mode
         self.dr3_coef = dr3_coef
         #: As given (``"auto"`` or a bool); ``use_target_network`` holds the value in use
@@ -488,8 +502,9 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         joint_forward = not self.use_target_network  # bootstrap from the online critic's own forward pass
         needs_next_features = joint_forward or self.ntk_coef > 0 or self.dr3_coef > 0
         needs_uniform = self.cql_alpha > 0 or self.ntk_coef > 0
-        policy_proposals = self.cql_alpha > 0 and self.cql_mode == "robomimic"
-        n_proposed = self.cql_n_actions * (3 if policy_proposals else 1)
+        # proposals of the policy: K of pi(s) and K of pi(s_n) for the released CQL form
+        n_policy = 2 * self.cql_n_actions if self.cql_alpha > 0 and self.cql_mode == "robomimic" else 0
+        n_proposed = self.cql_n_actions + n_policy
         action_dim = self.action_space.shape[0]  # type: ignore[index]
         stats: dict[str, list[th.Tensor]] = {}
         zero = th.zeros((), device=self.device)  # the value of a term that is off
@@ -517,29 +532,32 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
                     next_log_prob = next_log_prob.reshape(-1, 1)
 
                 # One critic forward over [(s, a); (s, a') x K'; (s_n, a_n)], observation features computed once;
-                # the proposals a' are K uniform actions (and K of pi(s) and K of pi(s_n) for the released CQL form)
+                # the proposals a' are the policy's (above), then K uniform actions
                 proposed_actions = th.rand(self.cql_n_actions, n_batch, action_dim, device=self.device) * 2 - 1
                 log_density: float | th.Tensor = uniform_log_density(action_dim)
-                if policy_proposals:
+                if n_policy > 0:
                     with th.no_grad():
                         policy_actions, policy_log_prob = self._sample_policy(data.observations, data.next_observations)
-                    proposed_actions = th.cat([proposed_actions, policy_actions])
-                    log_density = th.cat([th.full_like(policy_log_prob[: self.cql_n_actions], log_density), policy_log_prob])
+                    proposed_actions = th.cat([policy_actions, proposed_actions])
+                    uniform_density = th.full_like(policy_log_prob[:1].expand(self.cql_n_actions, -1), log_density)
+                    log_density = th.cat([policy_log_prob, uniform_density])
                 embedding = self.critic.embed(data.observations)
                 pieces = [(embedding, data.actions)]
                 if needs_uniform:
                     pieces += [(embedding, proposed_actions[k]) for k in range(n_proposed)]
                 if needs_next_features:
                     pieces.append((self.critic.embed(data.next_observations), next_actions))
-                # the NTK gram penalty of [Phi(s, a_u); Phi(s_n, a_n)], the rows from n_batch on, in the heads' autograd node
-                fused_gram = self.ntk_coef > 0 and self.ntk_mode == "gram" and n_proposed == 1
+                # the NTK gram penalty of [Phi(s, a_u); Phi(s_n, a_n)], the rows from gram_start on, in the heads'
+                # autograd node
+                fused_gram = self.ntk_coef > 0 and self.ntk_mode == "gram" and self.cql_n_actions == 1
+                gram_start = (1 + n_policy) * n_batch
                 q_all, phi_all, gram_sums = self.critic.q_features_and_gram(
-                    th.cat([p[0] for p in pieces]), th.cat([p[1] for p in pieces]), n_batch if fused_gram else None
+                    th.cat([p[0] for p in pieces]), th.cat([p[1] for p in pieces]), gram_start if fused_gram else None
                 )
                 q_chunks, phi_chunks = q_all.split(n_batch, dim=1), phi_all.split(n_batch, dim=1)
                 q_data, phi_data = q_chunks[0], phi_chunks[0]
                 q_proposed = th.stack(q_chunks[1 : 1 + n_proposed], dim=1) if needs_uniform else None
-                phi_uniform = phi_chunks[1] if needs_uniform else None
+                phi_uniform = phi_chunks[1 + n_policy] if needs_uniform else None
                 phi_next = phi_chunks[-1] if needs_next_features else None
 
                 # N-step target from the online critic (semi-gradient) or from the target critic
@@ -561,7 +579,11 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
                 cql_weight = zero + 1.0
                 if self.cql_alpha > 0:
                     assert q_proposed is not None
-                    cql_loss = cql_penalty(q_proposed, proposed_actions, q_data, data.actions, self.cql_mode, log_density)
+                    # the margin of "margin" in the critic's own scale: mean|Q(s, a)| per member, shape (n_critics, 1, 1)
+                    margin = self.cql_margin * q_data.detach().abs().mean(dim=-1)[:, None, None]
+                    cql_loss = cql_penalty(
+                        q_proposed, proposed_actions, q_data, data.actions, self.cql_mode, log_density, margin
+                    )
                     if self.cql_weight_optimizer is not None:
                         cql_weight = self._update_cql_weight(cql_loss.detach() / q_data.shape[0])
                     critic_loss = critic_loss + cql_weight * self.cql_alpha * cql_loss
@@ -569,7 +591,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
                     assert phi_next is not None
                     assert phi_uniform is not None
                     if fused_gram:  # (the mean over the (2B)^2 entries: ntk_gram_penalty)
-                        ntk_loss = (gram_sums / (phi_all.shape[1] - n_batch) ** 2).sum()
+                        ntk_loss = (gram_sums / (phi_all.shape[1] - gram_start) ** 2).sum()
                     else:
                         with self._gram_autocast():
                             ntk_loss = ntk_penalty(phi_next.float(), phi_uniform.float(), mode=self.ntk_mode)
@@ -595,7 +617,12 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
                         n_demo = self.replay_buffer.last_demo_count  # type: ignore[attr-defined]
                         bc_loss = ((mode_pi - data.actions) ** 2)[:n_demo]
                         bc_loss = bc_loss.sum(dim=-1).mean() if n_demo > 0 else zero
-                        actor_loss = actor_loss + self.actor_bc_coef * q_pi.abs().mean().detach() * bc_loss
+                        if self.actor_bc_scale == "grad":  # the critic's pull on the actions: mean ||dQ/da||
+                            (q_slope,) = th.autograd.grad(q_pi.sum(), actions_pi, retain_graph=True)
+                            bc_scale = q_slope.norm(dim=-1).mean()
+                        else:
+                            bc_scale = q_pi.abs().mean()
+                        actor_loss = actor_loss + self.actor_bc_coef * bc_scale.detach() * bc_loss
                     self.actor.optimizer.zero_grad()
                     if ent_coef_optimizer is not None:
                         ent_coef_optimizer.zero_grad()
@@ -740,6 +767,10 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
             saved_pytorch_variables.append("log_cql_weight")
             state_dicts.append("cql_weight_optimizer")
         return state_dicts, saved_pytorch_variables
+
+
+#: What the actor's BC term is scaled by (``actor_bc_scale``)
+BC_SCALES = ("q", "grad")
 
 
 @contextmanager
