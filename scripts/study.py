@@ -102,6 +102,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "latents are cached (LatentCacheReplayBuffer) and the actor and critics keep the study's widths",
     )
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--demo-seed", type=int, default=0, help="Seed of the first demo attempt when --demos is recorded")
+    parser.add_argument("--eval-seed", type=int, default=EVAL_SEED, help="Evaluation attempt k is reset with this + k")
+    parser.add_argument(
+        "--class-defaults",
+        action="store_true",
+        help="Build the algorithm with its own defaults (demos, seed and --kwargs only) instead of the study's settings",
+    )
     parser.add_argument(
         "--checkpoint",
         default=None,
@@ -113,9 +120,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def build_model(args: argparse.Namespace, env: gym.Env, demos: str) -> Any:
     overrides = json.loads(args.kwargs)
-    kwargs = {**BASE_KWARGS, **overrides}
+    base = {"policy_kwargs": {}} if args.class_defaults else BASE_KWARGS
+    kwargs = {**base, **overrides}
     if "policy_kwargs" in overrides:
-        kwargs["policy_kwargs"] = {**BASE_KWARGS["policy_kwargs"], **overrides["policy_kwargs"]}
+        kwargs["policy_kwargs"] = {**base["policy_kwargs"], **overrides["policy_kwargs"]}
     for key in ("activation_fn", "critic_activation_fn"):
         if isinstance(kwargs["policy_kwargs"].get(key), str):
             kwargs["policy_kwargs"][key] = getattr(nn, kwargs["policy_kwargs"][key])
@@ -139,7 +147,9 @@ def main(argv: list[str] | None = None) -> None:
     th.set_num_threads(args.threads)
     keep_freed_memory()
     env_kwargs = json.loads(args.env_kwargs)
-    demos = ensure_demos(args.demos or f"demos/{args.env}_50.hdf5", args.env, env_kwargs, n=50, verbose=0)
+    demos = ensure_demos(
+        args.demos or f"demos/{args.env}_50.hdf5", args.env, env_kwargs, n=50, seed=args.demo_seed, verbose=0
+    )
     env = gym.make(args.env, **env_kwargs)
     env.reset(seed=args.seed)
     eval_env = gym.make(args.env, **env_kwargs)
@@ -166,6 +176,7 @@ def main(argv: list[str] | None = None) -> None:
             "phase": phase,
             "offline_steps": offline_steps,
             "attempts": result["episodes"],
+            "eval_episodes": args.eval_episodes,
             "success": result["success_rate"],
             "p_stop": result["p_stop_rate"],
             "mean_return": result["mean_return"],
@@ -195,7 +206,7 @@ def main(argv: list[str] | None = None) -> None:
         eval_env,
         eval_every=args.eval_every,
         n_eval_episodes=args.eval_episodes,
-        seed=EVAL_SEED,
+        seed=args.eval_seed,
         max_episodes=args.episodes,
         on_eval=lambda result: record_eval("online" if result["episodes"] > 0 else "offline", done, result),
     )

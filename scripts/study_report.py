@@ -2,7 +2,9 @@
 Aggregate the records of ``scripts/study.py`` over seeds: for each configuration and evaluation point, the success
 and P-stop rates over seeds as IQM and mean with 95% stratified bootstrap CIs (rliable), and the pooled success over
 all evaluation attempts with its Wilson 95% interval; then, per configuration with an online phase, the paper's
-ablation metric: the success and P-stop rates over all training attempts of the online phase (``[overall]`` lines).
+ablation metric: the success and P-stop rates over all training attempts of the online phase (``[overall]`` lines);
+then, per configuration with several offline evaluations, the best evaluation of each seed (the paper's protocol:
+the best checkpoint) beside its last one (``[best]`` lines).
 
     python scripts/study_report.py results/study/records.jsonl [--names sq bc] [--min-seeds 3]
 """
@@ -48,7 +50,7 @@ def main(argv: list[str] | None = None) -> None:
         success = np.array([[runs[s]["success"]] for s in seeds])
         p_stop = np.array([[runs[s]["p_stop"]] for s in seeds])
         stats = aggregate_scores({"success": success, "p_stop": p_stop}, reps=2000)
-        n_eval = 50 * len(seeds)
+        n_eval = sum(runs[x].get("eval_episodes", 50) for x in seeds)
         low, high = wilson_interval(success.mean(), n_eval)
         s, p = stats["success"], stats["p_stop"]
         train = [runs[x]["train_success"] for x in seeds if runs[x].get("train_success") is not None]
@@ -61,6 +63,33 @@ def main(argv: list[str] | None = None) -> None:
         )
 
     overall(list(groups.values()), args.min_seeds)
+    best_and_last(list(groups.values()), args.min_seeds)
+
+
+def best_and_last(groups: list[dict[int, dict]], min_seeds: int) -> None:
+    """Per configuration with more than one offline evaluation: each seed's best and last offline success."""
+    curves: dict[tuple[str, str], dict[int, list[dict]]] = defaultdict(lambda: defaultdict(list))
+    for runs in groups:
+        for seed, record in runs.items():
+            if record["phase"] == "offline":
+                curves[(record["name"], record["env"])][seed].append(record)
+    for (name, env), per_seed in sorted(curves.items()):
+        seeds = sorted(per_seed)
+        if len(seeds) < min_seeds or all(len(per_seed[seed]) < 2 for seed in seeds):
+            continue
+        best, last, at = [], [], []
+        for seed in seeds:
+            records = sorted(per_seed[seed], key=lambda r: r["offline_steps"])
+            top = max(records, key=lambda r: r["success"])
+            best.append(top["success"])
+            at.append(top["offline_steps"])
+            last.append(records[-1]["success"])
+        steps = sorted({r["offline_steps"] for seed in seeds for r in per_seed[seed]})
+        print(
+            f"[best] {name} {env} seeds={seeds} evaluations at {steps}: best mean {np.mean(best):.2f} (per seed "
+            f"{' '.join(f'{v:.2f}@{k}' for v, k in zip(best, at))}), last mean {np.mean(last):.2f} (per seed "
+            f"{' '.join(f'{v:.2f}' for v in last)})"
+        )
 
 
 def overall(groups: list[dict[int, dict]], min_seeds: int) -> None:

@@ -43,16 +43,25 @@ def test_defaults_are_the_documented_ones():
     assert model.optimize_memory_usage is False and model.replay_buffer_kwargs == {"n_steps": 1, "gamma": 0.99}
     # ``"auto"`` without demos: SAC's online settings
     assert (model.n_steps_setting, model.cql_alpha_setting, model.ntk_coef_setting) == ("auto", "auto", "auto")
+    assert (model.cql_mode_setting, model.actor_bc_coef_setting, model.ent_coef_setting) == ("auto", "auto", "auto")
     assert (model.n_steps, model.cql_alpha, model.ntk_coef, model.replay_buffer.n_steps) == (1, 0.0, 0.0, 1)
     assert model.use_target_network_setting == "auto" and model.use_target_network is True
     assert model.critic_target is not None and model.policy_kwargs["use_target_network"] is True
     # ``ent_coef="auto"`` starts at 1, ``target_entropy="auto"`` is minus the action dimension
     assert model.ent_coef == "auto" and model.log_ent_coef.item() == 0.0 and model.target_entropy == -2.0
     assert model.ent_coef_optimizer.param_groups[0]["lr"] == 3e-4
-    assert (model.cql_mode, model.cql_n_actions, model.cql_target_gap, model.cql_weight_lr) == ("weighted", 1, None, 1e-3)
+    assert (model.cql_mode, model.cql_n_actions, model.cql_target_gap, model.cql_weight_lr) == ("margin", 1, None, 1e-3)
+    assert model.cql_margin == 0.5 and model.actor_bc_scale == "grad"
     assert model.log_cql_weight is None and model.cql_weight_optimizer is None
     assert (model.ntk_mode, model.dr3_coef, model.target_update_interval) == ("gram", 0.0, 1)
     assert model.deterministic_backup is True and model.actor_bc_coef == 0.0
+    # with demonstrations "auto" gives the margin penalty, the BC term (1.0, scaled by the critic's slope), a fixed
+    # entropy coefficient of 0.01 (no optimiser), the paper's CQL, NTK and 3-step settings and no target critic
+    chain = ChainEnv(n_states=3)
+    demo = SimplifiedQ("MlpPolicy", chain, demos=chain_demos(chain), **TINY)
+    assert (demo.cql_alpha, demo.ntk_coef, demo.n_steps, demo.cql_mode) == (1.0, 0.2, 3, "margin")
+    assert (demo.actor_bc_coef, demo.ent_coef, demo.log_ent_coef, demo.ent_coef_optimizer) == (1.0, 0.01, None, None)
+    assert demo.ent_coef_tensor.item() == pytest.approx(0.01) and demo.critic_target is None
     assert (model.demo_paths, model._demo_dataset, model.demo_filter_key, model.demo_key_map) == (None, None, None, None)
     assert (model.offline_gradient_steps, model._offline_steps_done, model.online_learning_rate) == (0, 0, None)
     assert (model.async_learning, model.async_utd, model.async_max_lag, model.async_publish_interval) == (False, 1.0, None, 60)
@@ -169,7 +178,11 @@ def test_policy_kwargs_cannot_set_use_target_network():
     [
         (dict(n_steps=0), "n_steps must be 'auto' or at least 1, got 0"),
         (dict(n_steps="three"), "n_steps must be 'auto' or at least 1, got 'three'"),
-        (dict(cql_mode="max"), "Unknown cql_mode 'max', expected one of ('weighted', 'logsumexp', 'robomimic')"),
+        (
+            dict(cql_mode="max"),
+            "Unknown cql_mode 'max', expected one of ('weighted', 'margin', 'logsumexp', 'robomimic') or 'auto'",
+        ),
+        (dict(actor_bc_scale="abs"), "Unknown actor_bc_scale 'abs', expected one of ('q', 'grad')"),
         (dict(ntk_mode="diag"), "Unknown ntk_mode 'diag', expected one of ('gram', 'cross')"),
         (dict(cql_n_actions=0), "cql_n_actions must be at least 1, got 0"),
         (
@@ -221,13 +234,19 @@ def test_limit_values_are_accepted(kwargs):
 
 
 def test_resolve_auto_and_checks_by_hand():
-    resolve = sq_module._resolve_auto
-    assert resolve("auto", "auto", "auto", has_demos=True) == (1.0, 0.2, 3)
-    assert resolve("auto", "auto", "auto", has_demos=False) == (0.0, 0.0, 1)
-    values = resolve(2, 0.5, 4, has_demos=True)
-    assert values == (2.0, 0.5, 4) and [type(v) for v in values] == [float, float, int]
-    assert resolve("auto", 0.5, "auto", has_demos=True) == (1.0, 0.5, 3)
-    assert resolve(0.5, "auto", 2, has_demos=False) == (0.5, 0.0, 2)
+    names = ("cql_alpha", "ntk_coef", "n_steps", "cql_mode", "actor_bc_coef", "ent_coef")
+
+    def resolve(*values, has_demos):
+        return tuple(sq_module._resolve_auto(dict(zip(names, values)), has_demos=has_demos).values())
+
+    auto = ("auto",) * 6
+    assert resolve(*auto, has_demos=True) == (1.0, 0.2, 3, "margin", 1.0, 0.01)
+    assert resolve(*auto, has_demos=False) == (0.0, 0.0, 1, "margin", 0.0, "auto")
+    values = resolve(2, 0.5, 4, "weighted", 1, "auto_0.1", has_demos=True)
+    assert values == (2.0, 0.5, 4, "weighted", 1.0, "auto_0.1")
+    assert [type(v) for v in values] == [float, float, int, str, float, str]
+    assert resolve("auto", 0.5, "auto", "logsumexp", "auto", 0.2, has_demos=True) == (1.0, 0.5, 3, "logsumexp", 1.0, 0.2)
+    assert resolve(0.5, "auto", 2, "auto", 0.4, "auto", has_demos=False) == (0.5, 0.0, 2, "margin", 0.4, "auto")
     sq_module._check_auto(a="auto", b=0.0, c=1)  # no error
     sq_module._check_coefficients(a=0.0, b=2.0)  # no error
     with pytest.raises(ValueError, match=full("Coefficients must be non-negative, got {'b': -0.1}")):
@@ -288,7 +307,10 @@ def test_auto_resolution_reports_and_drops_the_target(capsys):
     model.replay_buffer.add_demos(chain_demos(env))
     model.learn_offline(1)
     out = capsys.readouterr().out
-    assert "SimplifiedQ: cql_alpha=1.0, ntk_coef=0.2, n_steps=3\n" in out
+    line = "SimplifiedQ: cql_alpha=1.0, ntk_coef=0.2, n_steps=3, cql_mode=margin, actor_bc_coef=1.0, ent_coef=0.01\n"
+    assert line in out
+    # the learned entropy coefficient of "auto" is dropped for the fixed one of demonstrations
+    assert model.ent_coef == 0.01 and model.log_ent_coef is None and model.ent_coef_optimizer is None
     assert "SimplifiedQ: use_target_network=False (demonstrations)\n" in out
     assert model.critic_target is None and model.policy.critic_target is None and model.policy.use_target_network is False
     assert model.use_target_network is False

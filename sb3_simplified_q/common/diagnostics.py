@@ -159,9 +159,8 @@ def policy_diagnostics(model: Any, observations: Any, actions: th.Tensor, n_unif
     - ``grad_mean``: per dimension, the signed mean ``dQ/da`` at ``pi(s)``: ``grad_mean = -grad_magnitude`` (or
       ``+``) says the slope has one sign in every state, whatever the data action there;
     - ``bc_grad_magnitude`` (models with ``actor_bc_coef > 0``): per dimension, the mean magnitude of the BC term's
-      gradient on the action, ``actor_bc_coef * mean|Q(s, pi(s))| * 2 |pi(s) - a|`` (``mean||dQ/da||`` in place of ``mean|Q|`` with
-      ``actor_bc_scale="grad"``), the force it sets against
-      ``dQ/da`` in the actor's loss;
+      gradient on the action, ``actor_bc_coef * mean|Q(s, pi(s))| * 2 |pi(s) - a|`` (``mean||dQ/da||`` in place of
+      ``mean|Q|`` with ``actor_bc_scale="grad"``), the force it sets against ``dQ/da`` in the actor's loss;
     - ``sign_agreement``: per dimension, the fraction of states where ``pi(s)`` and the data action have the same
       sign (for a binary command such as a gripper: how often the policy gives the demo's command);
     - ``q_data``, ``q_pi``, ``q_uniform``: mean ensemble-minimum Q of the data actions, of ``pi(s)`` and of

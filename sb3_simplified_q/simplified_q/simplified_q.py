@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import functools
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager, nullcontext
 from typing import Any, ClassVar, TypeVar
 
@@ -97,13 +97,15 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         once (with SB3's buffers it selects their memory-efficient variant)
     :param n_steps: Number of steps of the N-step return; ``"auto"`` (default): the paper's 3 with demonstrations,
         else 1 (as SAC)
-    :param ent_coef: Entropy regularization coefficient, ``"auto"`` (or ``"auto_0.1"``) to learn it as in SAC
+    :param ent_coef: Entropy regularization coefficient, ``"auto_0.1"`` (``"auto_<initial value>"``) to learn it as in
+        SAC; ``"auto"`` (default): learned from 1.0 as SAC's ``"auto"`` without demonstrations, fixed at 0.01 with them
     :param target_entropy: target entropy when learning ``ent_coef``
     :param cql_alpha: Coefficient of the CQL penalty (0 disables it); ``"auto"`` (default): the paper's 1.0 when the
         model has demonstrations (``demos`` or a non-empty demo store when ``learn()`` starts), else 0 (online RL)
-    :param cql_mode: ``"weighted"`` (the paper's distance-weighted penalty), ``"logsumexp"`` (CQL(H) on uniform
-        actions) or ``"robomimic"`` (the released code's CQL(H): ``cql_n_actions`` uniform, ``pi(s)`` and ``pi(s')``
-        actions, all evaluated at ``s`` with their importance weights, no ``-log K``)
+    :param cql_mode: ``"margin"`` (the distance-weighted penalty held at a margin: bounded), ``"weighted"`` (the
+        paper's distance-weighted penalty), ``"logsumexp"`` (CQL(H) on uniform actions) or ``"robomimic"`` (the released
+        code's CQL(H): ``cql_n_actions`` uniform, ``pi(s)`` and ``pi(s')`` actions, all evaluated at ``s`` with their
+        importance weights, no ``-log K``); ``"auto"`` (default): ``"margin"`` (``docs/robomimic.md`` has the evidence)
     :param cql_margin: The margin of ``cql_mode="margin"``, relative to the critic's scale: a proposal ``a'`` is
         pushed down while ``Q(s, a') > Q(s, a) - cql_margin * mean|Q(s, a)| * (1 - exp(-||a - a'||**2))`` (the
         mean over the batch, per critic, no gradient), so the bound holds whatever the reward scale
@@ -122,12 +124,13 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         holds some when ``learn()`` starts: the target critic is then dropped), SAC's target critic without them
     :param target_update_interval: update the target network every ``target_update_interval`` gradient steps
     :param deterministic_backup: Leave the entropy term out of the target (as the released code)
-    :param actor_bc_coef: Weight of a behaviour-cloning term in the actor loss (not in the paper; 0 disables it):
-        ``actor_bc_coef * mean|Q(s, a~)| * mean ||pi(s) - a||**2`` over the demo-store part of each batch, with
-        ``pi(s)`` the deterministic action. The ``mean|Q|`` factor (no gradient) makes it independent of the reward
-        scale, as TD3+BC's normalisation: ``actor_bc_coef = 1 / alpha`` of TD3+BC (0.4 for its 2.5)
-    :param actor_bc_scale: What the BC term is scaled by: ``"q"`` (``mean|Q(s, a~)|``, TD3+BC) or ``"grad"``
-        (``mean ||dQ/da||`` at ``a~``, the size of the critic's pull on the actor's actions, no gradient): with
+    :param actor_bc_coef: Weight of a behaviour-cloning term in the actor loss (not in the paper; 0 disables it;
+        ``"auto"``, the default: 1.0 with demonstrations, else 0):
+        ``actor_bc_coef * scale * mean ||pi(s) - a||**2`` over the demo-store part of each batch, with ``pi(s)`` the
+        deterministic action and ``scale`` (no gradient) set by ``actor_bc_scale``
+    :param actor_bc_scale: What the BC term is scaled by: ``"q"`` (``mean|Q(s, a~)|``, TD3+BC's normalisation:
+        ``actor_bc_coef = 1 / alpha`` of TD3+BC, 0.4 for its 2.5) or ``"grad"`` (default: ``mean ||dQ/da||`` at ``a~``,
+        the size of the critic's pull on the actor's actions): with
         ``"grad"`` the BC term's pull on ``pi(s)``, ``2 * actor_bc_coef * mean||dQ/da|| * (pi(s) - a)``, outweighs the
         critic's wherever ``pi(s)`` is farther than about ``1 / (2 * actor_bc_coef)`` from the demo action, whatever
         the scale of the rewards or of the critic's action slopes
@@ -188,7 +191,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         ent_coef: str | float = "auto",
         target_entropy: str | float = "auto",
         cql_alpha: float | str = "auto",
-        cql_mode: str = "weighted",
+        cql_mode: str = "auto",
         cql_margin: float = 0.5,
         cql_n_actions: int = 1,
         cql_target_gap: float | None = None,
@@ -199,8 +202,8 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         use_target_network: bool | str = "auto",
         target_update_interval: int = 1,
         deterministic_backup: bool = True,
-        actor_bc_coef: float = 0.0,
-        actor_bc_scale: str = "q",
+        actor_bc_coef: float | str = "auto",
+        actor_bc_scale: str = "grad",
         demos: DemoSource = None,
         demo_filter_key: str | None = None,
         demo_key_map: dict[str, str] | None = None,
@@ -221,13 +224,13 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
-        _check_auto(cql_alpha=cql_alpha, ntk_coef=ntk_coef)
+        _check_auto(cql_alpha=cql_alpha, ntk_coef=ntk_coef, actor_bc_coef=actor_bc_coef)
         _check_coefficients(dr3_coef=dr3_coef, tau=tau)
         if n_steps != "auto" and (isinstance(n_steps, str) or n_steps < 1):
             raise ValueError(f"n_steps must be 'auto' or at least 1, got {n_steps!r}")
         has_demos = demos is not None
-        if cql_mode not in CQL_MODES:
-            raise ValueError(f"Unknown cql_mode {cql_mode!r}, expected one of {CQL_MODES}")
+        if cql_mode != "auto" and cql_mode not in CQL_MODES:
+            raise ValueError(f"Unknown cql_mode {cql_mode!r}, expected one of {CQL_MODES} or 'auto'")
         if ntk_mode not in NTK_MODES:
             raise ValueError(f"Unknown ntk_mode {ntk_mode!r}, expected one of {NTK_MODES}")
         if cql_n_actions < 1:
@@ -238,7 +241,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
             raise ValueError(f"Unknown actor_bc_scale {actor_bc_scale!r}, expected one of {BC_SCALES}")
         if cql_mode == "robomimic" and use_sde:
             raise ValueError("cql_mode='robomimic' samples the squashed Gaussian policy: it does not support use_sde")
-        _check_coefficients(actor_bc_coef=actor_bc_coef, cql_weight_lr=cql_weight_lr, cql_margin=cql_margin)
+        _check_coefficients(cql_weight_lr=cql_weight_lr, cql_margin=cql_margin)
         if offline_gradient_steps < 0:
             raise ValueError(f"offline_gradient_steps must be non-negative, got {offline_gradient_steps}")
         if use_target_network != "auto" and not isinstance(use_target_network, (bool, np.bool_)):
@@ -280,23 +283,28 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         )
         self.target_entropy = target_entropy
         self.log_ent_coef: th.Tensor | None = None
-        self.ent_coef = ent_coef
         self.ent_coef_optimizer: th.optim.Adam | None = None
-        #: The arguments as given (``"auto"`` or a number); ``cql_alpha`` and ``ntk_coef`` hold the values in use
-        # (None while ``load`` builds the model: the saved settings are restored next; saves from before the settings
-        # existed keep their saved numbers)
-        self.cql_alpha_setting: float | str | None = cql_alpha if _init_setup_model else None
-        self.ntk_coef_setting: float | str | None = ntk_coef if _init_setup_model else None
-        self.n_steps_setting: int | str | None = n_steps if _init_setup_model else None
-        self.cql_alpha, self.ntk_coef, self.n_steps = _resolve_auto(cql_alpha, ntk_coef, n_steps, has_demos=has_demos)
-        self.cql_mode = cql_mode
+        #: The arguments as given (``"auto"`` or a value), as ``<name>_setting``; ``cql_alpha`` etc. hold the values in
+        # use (None while ``load`` builds the model: the saved settings are restored next; saves from before the
+        # settings existed keep their saved values)
+        given = {
+            "cql_alpha": cql_alpha,
+            "ntk_coef": ntk_coef,
+            "n_steps": n_steps,
+            "cql_mode": cql_mode,
+            "actor_bc_coef": actor_bc_coef,
+            "ent_coef": ent_coef,
+        }
+        for name, value in given.items():
+            setattr(self, f"{name}_setting", value if _init_setup_model else None)
+        for name, value in _resolve_auto(given, has_demos=has_demos).items():
+            setattr(self, name, value)
         self.cql_margin = cql_margin
         self.cql_n_actions = cql_n_actions
         self.cql_target_gap = cql_target_gap
         self.cql_weight_lr = cql_weight_lr
         self.log_cql_weight: th.Tensor | None = None
         self.cql_weight_optimizer: th.optim.Adam | None = None
-        self.actor_bc_coef = actor_bc_coef
         self.actor_bc_scale = actor_bc_scale
         self.ntk_mode = ntk_mode
         self.dr3_coef = dr3_coef
@@ -382,7 +390,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         if self.cql_target_gap is not None:
             self.log_cql_weight = th.zeros(1, device=self.device, requires_grad=True)
             self.cql_weight_optimizer = th.optim.Adam([self.log_cql_weight], lr=self.cql_weight_lr)
-        if self.actor_bc_coef > 0 and not hasattr(self.replay_buffer, "add_demos"):
+        if self.actor_bc_coef_setting != "auto" and self.actor_bc_coef > 0 and not hasattr(self.replay_buffer, "add_demos"):
             raise ValueError("actor_bc_coef > 0 needs a replay buffer with a demo store (a DemoReplayBuffer)")
         if hasattr(self.replay_buffer, "attach_encoder"):  # LatentCacheReplayBuffer: latents of the frozen encoder
             self.replay_buffer.attach_encoder(self.policy.latent_encoder())
@@ -400,15 +408,23 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         return getattr(self, "_had_demos", False)
 
     def _resolve_auto_coefficients(self) -> None:
-        """Set ``cql_alpha``, ``ntk_coef`` and ``n_steps`` given as ``"auto"`` from whether there are demonstrations."""
-        settings = [getattr(self, f"{name}_setting", None) for name in ("cql_alpha", "ntk_coef", "n_steps")]
+        """Set the settings given as ``"auto"`` (``AUTO_WITH_DEMOS``) from whether there are demonstrations."""
+        current = self._auto_values()
+        settings = {name: getattr(self, f"{name}_setting", None) for name in current}
         resolved = _resolve_auto(
-            *(current if setting is None else setting for setting, current in zip(settings, self._auto_values())),
+            {name: current[name] if setting is None else setting for name, setting in settings.items()},
             has_demos=self.has_demos(),
         )
-        if self.verbose >= 1 and resolved != self._auto_values():
-            print(f"{type(self).__name__}: cql_alpha={resolved[0]}, ntk_coef={resolved[1]}, n_steps={resolved[2]}")
-        self.cql_alpha, self.ntk_coef, self.n_steps = resolved
+        if resolved != current:
+            if self.verbose >= 1:
+                print(f"{type(self).__name__}: " + ", ".join(f"{name}={value}" for name, value in resolved.items()))
+            for name, value in resolved.items():
+                setattr(self, name, value)
+            if self.ent_coef != current["ent_coef"]:  # "auto" with demos: fixed, its optimiser dropped
+                self.log_ent_coef = self.ent_coef_optimizer = None
+                self.ent_coef_tensor = th.tensor(float(self.ent_coef), device=self.device)
+        if self.actor_bc_coef > 0 and not hasattr(self.replay_buffer, "add_demos"):
+            self.actor_bc_coef = 0.0  # ("auto" with demos on a buffer without a demo store: no demo rows to clone)
         if getattr(self, "use_target_network_setting", None) == "auto" and self.has_demos() and self.critic_target is not None:
             self._drop_target_network()  # demos arrived after the model was built: the paper's bootstrap
         if self._buffer_takes_n_steps and hasattr(self.replay_buffer, "add_demos"):
@@ -425,8 +441,8 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         self.batch_norm_stats_target = []
         self._create_aliases()
 
-    def _auto_values(self) -> tuple[float, float, int]:
-        return self.cql_alpha, self.ntk_coef, self.n_steps
+    def _auto_values(self) -> dict[str, Any]:
+        return {name: getattr(self, name) for name in AUTO_WITH_DEMOS}
 
     def _setup_learn(
         self,
@@ -786,23 +802,43 @@ def _requires_grad(parameters: list[th.nn.Parameter], flag: bool) -> Iterator[No
             param.requires_grad_(not flag)
 
 
-#: What ``"auto"`` gives with demonstrations: the paper's offline-to-online settings
-AUTO_WITH_DEMOS: dict[str, float] = {"cql_alpha": 1.0, "ntk_coef": 0.2, "n_steps": 3}
+#: What ``"auto"`` gives with demonstrations: the paper's offline-to-online settings (``cql_alpha``, ``ntk_coef``,
+#: ``n_steps``) and this package's (``docs/robomimic.md``): the margin form of the CQL penalty, a BC term in the actor scaled
+#: by the critic's action slope, and a fixed entropy coefficient (learned from demos whose commands are exactly +-1, it
+#: climbs without bound as the tanh-Gaussian saturates)
+AUTO_WITH_DEMOS: dict[str, Any] = {
+    "cql_alpha": 1.0,
+    "ntk_coef": 0.2,
+    "n_steps": 3,
+    "cql_mode": "margin",
+    "actor_bc_coef": 1.0,
+    "ent_coef": 0.01,
+}
 #: ... and without: online RL from scratch as SAC does it (with its target critic: no CQL penalty, no NTK term, 1-step
-#: returns)
-AUTO_WITHOUT_DEMOS: dict[str, float] = {"cql_alpha": 0.0, "ntk_coef": 0.0, "n_steps": 1}
+#: returns, no BC term, the entropy coefficient learned from 1.0)
+AUTO_WITHOUT_DEMOS: dict[str, Any] = {
+    "cql_alpha": 0.0,
+    "ntk_coef": 0.0,
+    "n_steps": 1,
+    "cql_mode": "margin",
+    "actor_bc_coef": 0.0,
+    "ent_coef": "auto",
+}
+#: How each setting's value is read (``ent_coef`` stays a string such as ``"auto_0.1"`` or becomes a number)
+_AUTO_TYPES: dict[str, Callable[[Any], Any]] = {
+    "cql_alpha": float,
+    "ntk_coef": float,
+    "n_steps": int,
+    "cql_mode": str,
+    "actor_bc_coef": float,
+    "ent_coef": lambda value: value if isinstance(value, str) else float(value),
+}
 
 
-def _resolve_auto(
-    cql_alpha: float | str, ntk_coef: float | str, n_steps: int | str, has_demos: bool
-) -> tuple[float, float, int]:
-    """The values of ``cql_alpha``, ``ntk_coef`` and ``n_steps`` in use: as given, or ``"auto"`` from ``has_demos``."""
+def _resolve_auto(settings: dict[str, Any], has_demos: bool) -> dict[str, Any]:
+    """The values in use of the settings (``AUTO_WITH_DEMOS``' keys): as given, or ``"auto"`` from ``has_demos``."""
     auto = AUTO_WITH_DEMOS if has_demos else AUTO_WITHOUT_DEMOS
-    return (
-        auto["cql_alpha"] if cql_alpha == "auto" else float(cql_alpha),
-        auto["ntk_coef"] if ntk_coef == "auto" else float(ntk_coef),
-        int(auto["n_steps"] if n_steps == "auto" else n_steps),
-    )
+    return {name: _AUTO_TYPES[name](auto[name] if value == "auto" else value) for name, value in settings.items()}
 
 
 def _check_auto(**coefficients: float | str) -> None:
