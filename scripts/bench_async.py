@@ -48,6 +48,8 @@ def make_model(width: int, seed: int, demos: str, **kwargs) -> SimplifiedQ:
         gradient_steps=-1,
         ent_coef=0.01,
         actor_bc_coef=0.4,
+        actor_bc_scale="q",
+        cql_mode="weighted",
         seed=seed,
         policy_kwargs=dict(net_arch=dict(pi=[64, 64], qf=[width, width])),
         **kwargs,

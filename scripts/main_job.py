@@ -84,7 +84,9 @@ CPU_HYPERPARAMS: dict[str, Any] = {
     "gamma": 0.99,
     "cql_alpha": 1.0,
     "ntk_coef": 0.2,
+    "cql_mode": "weighted",
     "actor_bc_coef": 0.4,  # not in the paper: without it the critic gives the actor no direction (docs/results.md)
+    "actor_bc_scale": "q",  # TD3+BC's normalisation by mean|Q|, as measured
     "stats_window_size": 10,
     "policy_kwargs": {
         "net_arch": {"pi": [64, 64], "qf": [256, 256]},

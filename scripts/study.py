@@ -46,6 +46,8 @@ BASE_KWARGS: dict[str, Any] = {
     "gamma": 0.99,
     "ent_coef": "auto_0.01",
     "cql_alpha": 1.0,
+    "cql_mode": "weighted",
+    "actor_bc_coef": 0.0,
     "ntk_coef": 0.2,
     "policy_kwargs": {
         "net_arch": {"pi": [64, 64], "qf": [256, 256]},

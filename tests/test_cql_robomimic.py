@@ -98,21 +98,30 @@ def test_bad_cql_arguments():
         make_model(actor_bc_coef=-1.0)
 
 
-def test_actor_bc_term_learns_a_state_dependent_demo_action():
+@pytest.mark.parametrize("scale", ["q", "grad"])
+def test_actor_bc_term_learns_a_state_dependent_demo_action(scale):
     """
     Zero rewards and no CQL give the critic no reason to prefer the demos' a = 2 obs[0], so the actor learns it
     through the BC term. Demo-action MSE in [-1, 1] units after 400 offline steps, measured on seeds 0, 1, 2:
-    0.0012 / 0.0033 / 0.0098 with actor_bc_coef=1 and 0.037 / 0.26 / 0.34 without it (ratios 29-81); the test asks
-    for an error below 0.03 and at least 3 times lower than without the term.
+    0.037 / 0.26 / 0.34 without the term; with ``actor_bc_coef=1`` scaled by ``mean|Q|`` 0.0012 / 0.0033 / 0.0098
+    (ratios 29-81), scaled by the critic's slope ``mean||dQ/da||`` 0.017 / 0.071 / 0.096 (ratios 2.2-3.7: this
+    critic is nearly flat, so the slope-scaled term is weak against the entropy term). The test asks, on seed 0, for
+    an error below 0.03 and at least 3 times lower than without the term (``"q"``), or at least 1.8 times lower
+    (``"grad"``).
     """
     errors = {}
     for coef in (1.0, 0.0):
-        model = make_model(demos=state_dependent_demos(), actor_bc_coef=coef, cql_alpha=0.0, learning_rate=3e-3)
+        model = make_model(
+            demos=state_dependent_demos(), actor_bc_coef=coef, actor_bc_scale=scale, cql_alpha=0.0, learning_rate=3e-3
+        )
         model.learn_offline(400)
         obs = th.rand(256, 3, generator=th.Generator().manual_seed(1)) * 2 - 1
         with th.no_grad():
             errors[coef] = ((model.actor(obs, deterministic=True) - obs[:, :1]) ** 2).mean().item()
-    assert errors[1.0] < 0.03 and errors[0.0] > 3 * errors[1.0], errors
+    if scale == "q":
+        assert errors[1.0] < 0.03 and errors[0.0] > 3 * errors[1.0], errors
+    else:
+        assert errors[0.0] > 1.8 * errors[1.0], errors
 
 
 def test_actor_bc_term_needs_a_demo_store():

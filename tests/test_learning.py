@@ -28,6 +28,7 @@ def make_model(seed: int, env: ChainEnv | None = None, **kwargs) -> SimplifiedQ:
         cql_alpha=0.0,
         cql_mode="weighted",
         cql_n_actions=1,
+        actor_bc_coef=0.0,
         ntk_coef=0.0,
         ntk_mode="gram",
         dr3_coef=0.0,

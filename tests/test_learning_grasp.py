@@ -40,6 +40,7 @@ def short_run(demos: str, seed: int, **overrides) -> tuple[float, float]:
         ntk_coef=0.2,
         ntk_mode="gram",
         actor_bc_coef=0.4,
+        actor_bc_scale="q",
         use_target_network=False,
         policy_kwargs=dict(net_arch=dict(pi=[64, 64], qf=[256, 256]), activation_fn=nn.Tanh, critic_activation_fn=nn.ReLU),
     )

@@ -80,6 +80,7 @@ cpu_scale:
     gradient_steps: 60
     ent_coef: 0.01
     actor_bc_coef: 0.4
+    actor_bc_scale: q
   RobomimicLift-v0: &robomimic_cpu
     <<: *vacuum_cpu
     n_timesteps: 4000
