@@ -79,9 +79,23 @@ def test_hdf5_to_minari_to_hdf5(grasp_demos, tmp_path, minari_store):
                     np.testing.assert_array_equal(value, expected)
 
 
+class _SameInfoKeys(gym.Wrapper):
+    """Gives every info a ``TimeLimit.truncated`` entry (rl_zoo3's patched TimeLimit adds it at truncation only)."""
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        return obs, {"TimeLimit.truncated": False, **info}
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, reward, terminated, truncated, {"TimeLimit.truncated": bool(truncated), **info}
+
+
 def test_data_collector_dataset_loads(minari_store):
     """A dataset recorded by Minari's own DataCollector on the grasp loads as it is, success flags included."""
-    env = minari.DataCollector(gym.make("VacuumGraspState-v0", max_episode_steps=10), record_infos=True)
+    # rl_zoo3, once imported (other tests of the session do), patches gymnasium's TimeLimit to add
+    # info["TimeLimit.truncated"] on the truncating step only; the DataCollector needs the same keys at every step
+    env = minari.DataCollector(_SameInfoKeys(gym.make("VacuumGraspState-v0", max_episode_steps=10)), record_infos=True)
     demonstrator = make_demonstrator(env.env, seed=0)
     lengths = []
     for seed in range(2):
