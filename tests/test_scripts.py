@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+from types import SimpleNamespace
 
 import gymnasium as gym
 import minari
@@ -228,3 +229,40 @@ def test_main_job_async_learning(tmp_path):
     # the learner did one update per env step, as the serial schedule (and 4 offline ones before)
     assert summary["online_episodes"] == 2 and summary["gradient_steps"] == 4 + summary["online_timesteps"]
     assert SimplifiedQ.load(out / "model.zip").async_learning
+
+
+def test_study_resumes_from_its_checkpoint_and_reports_best_and_last(tmp_path, sweep_demos, capsys):
+    """A study run started again with the same --checkpoint continues after its last evaluation (records not repeated)."""
+    study, report = load_script("study"), load_script("study_report")
+    records, checkpoint = tmp_path / "records.jsonl", tmp_path / "checkpoint"
+    common = ["--name", "t", "--demos", sweep_demos, "--episodes", "0", "--eval-episodes", "1", "--out", str(records)]
+    common += ["--checkpoint", str(checkpoint), "--kwargs", json.dumps({"batch_size": 8})]
+    study.main([*common, "--offline-steps", "20", "--offline-evals", "10", "20"])
+    assert "resumed" not in capsys.readouterr().out
+    study.main([*common, "--offline-steps", "30", "--offline-evals", "10", "20", "30"])
+    assert "t seed=0 resumed from" in capsys.readouterr().out
+    lines = [json.loads(line) for line in records.read_text().splitlines()]
+    assert [line["offline_steps"] for line in lines] == [10, 20, 30]
+    assert all(line["eval_episodes"] == 1 for line in lines)
+    (state,) = [json.loads(path.read_text()) for path in checkpoint.glob("*/state.json")]  # the newest one kept
+    assert state["offline_steps_done"] == 30 and state["algo"] == "simplified_q"
+    report.main([str(records)])
+    best = [line for line in capsys.readouterr().out.splitlines() if line.startswith("[best]")]
+    assert len(best) == 1 and best[0].startswith("[best] t VacuumGraspState-v0 seeds=[0] evaluations at [10, 20, 30]")
+
+
+def test_robomimic_study_commands_and_finished_runs(tmp_path):
+    driver = load_script("robomimic_study")
+    records = tmp_path / "records.jsonl"
+    args = SimpleNamespace(steps=20_000, eval_every=10_000, eval_episodes=50, records=str(records), checkpoints="ck")
+    cmd = driver.command("sq", "RobomimicLift-v0", 2, args)
+    assert cmd[cmd.index("--name") + 1] == "rm-sq-20k" and cmd[cmd.index("--algo") + 1] == "simplified_q"
+    assert cmd[cmd.index("--offline-evals") + 1 : cmd.index("--episodes")] == ["10000", "20000"]
+    assert json.loads(cmd[cmd.index("--kwargs") + 1])["cql_mode"] == "margin"
+    assert cmd[cmd.index("--checkpoint") + 1] == os.path.join("ck", "sq-RobomimicLift-v0-2")
+    assert not driver.finished(str(records), "rm-sq-20k", "RobomimicLift-v0", 2, 20_000)
+    record = {"name": "rm-sq-20k", "env": "RobomimicLift-v0", "seed": 2, "phase": "offline", "offline_steps": 10_000}
+    records.write_text(json.dumps(record) + "\n")
+    assert not driver.finished(str(records), "rm-sq-20k", "RobomimicLift-v0", 2, 20_000)  # stopped half-way
+    records.write_text(records.read_text() + json.dumps({**record, "offline_steps": 20_000}) + "\n")
+    assert driver.finished(str(records), "rm-sq-20k", "RobomimicLift-v0", 2, 20_000)
