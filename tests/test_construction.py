@@ -610,12 +610,20 @@ def test_entropy_optimiser_starts_at_the_schedule_start():
     assert model.ent_coef_optimizer.param_groups[0]["lr"] == pytest.approx(1e-3)
 
 
-def test_saves_from_before_the_settings_keep_their_numbers():
+def test_saves_from_before_the_settings_keep_their_numbers(tmp_path):
     """A model whose save has no ``*_setting`` attributes keeps the numbers it was saved with."""
     env = ChainEnv(n_states=3)
     model = SimplifiedQ("MlpPolicy", env, cql_alpha=0.5, ntk_coef=0.1, n_steps=2, batch_size=4, **TINY)
     for name in ("cql_alpha_setting", "ntk_coef_setting", "n_steps_setting", "use_target_network_setting"):
         delattr(model, name)
+    # a save from before actor_bc_scale existed: its BC term keeps the mean|Q| scale
+    path = str(tmp_path / "old.zip")
+    old = SimplifiedQ("MlpPolicy", env, actor_bc_coef=0.4, batch_size=4, **TINY)
+    old.save(path, exclude=["actor_bc_scale"])
+    loaded = SimplifiedQ.load(path, env=env)
+    assert loaded.actor_bc_scale == "q" and loaded.actor_bc_coef == 0.4
+    old.save(tmp_path / "new.zip")
+    assert SimplifiedQ.load(tmp_path / "new.zip", env=env).actor_bc_scale == "grad"
     model.replay_buffer.add_demos(chain_demos(env))
     model.learn_offline(1)
     assert (model.cql_alpha, model.ntk_coef, model.n_steps) == (0.5, 0.1, 2)

@@ -305,7 +305,8 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         self.cql_weight_lr = cql_weight_lr
         self.log_cql_weight: th.Tensor | None = None
         self.cql_weight_optimizer: th.optim.Adam | None = None
-        self.actor_bc_scale = actor_bc_scale
+        # (None while ``load`` builds the model: a save from before ``actor_bc_scale`` existed scaled by mean|Q|)
+        self.actor_bc_scale: str | None = actor_bc_scale if _init_setup_model else None
         self.ntk_mode = ntk_mode
         self.dr3_coef = dr3_coef
         #: As given (``"auto"`` or a bool); ``use_target_network`` holds the value in use
@@ -375,6 +376,8 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         #: the actor's pass switch it to evaluation mode (a switch walks every submodule, a cost on each update)
         mode_dependent = (th.nn.modules.batchnorm._BatchNorm, BatchRenorm, th.nn.modules.dropout._DropoutNd)
         self._critic_has_modes = any(isinstance(module, mode_dependent) for module in self.critic.modules())
+        if self.actor_bc_scale is None:
+            self.actor_bc_scale = "q"
         if self.target_entropy == "auto":
             self.target_entropy = -float(np.prod(self.action_space.shape))  # type: ignore[union-attr]
         else:
