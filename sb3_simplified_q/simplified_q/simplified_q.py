@@ -393,7 +393,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         if self.cql_target_gap is not None:
             self.log_cql_weight = th.zeros(1, device=self.device, requires_grad=True)
             self.cql_weight_optimizer = th.optim.Adam([self.log_cql_weight], lr=self.cql_weight_lr)
-        if self.actor_bc_coef_setting != "auto" and self.actor_bc_coef > 0 and not hasattr(self.replay_buffer, "add_demos"):
+        if self.actor_bc_coef > 0 and not hasattr(self.replay_buffer, "add_demos"):
             raise ValueError("actor_bc_coef > 0 needs a replay buffer with a demo store (a DemoReplayBuffer)")
         if hasattr(self.replay_buffer, "attach_encoder"):  # LatentCacheReplayBuffer: latents of the frozen encoder
             self.replay_buffer.attach_encoder(self.policy.latent_encoder())
@@ -426,8 +426,6 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
             if self.ent_coef != current["ent_coef"]:  # "auto" with demos: fixed, its optimiser dropped
                 self.log_ent_coef = self.ent_coef_optimizer = None
                 self.ent_coef_tensor = th.tensor(float(self.ent_coef), device=self.device)
-        if self.actor_bc_coef > 0 and not hasattr(self.replay_buffer, "add_demos"):
-            self.actor_bc_coef = 0.0  # ("auto" with demos on a buffer without a demo store: no demo rows to clone)
         if getattr(self, "use_target_network_setting", None) == "auto" and self.has_demos() and self.critic_target is not None:
             self._drop_target_network()  # demos arrived after the model was built: the paper's bootstrap
         if self._buffer_takes_n_steps and hasattr(self.replay_buffer, "add_demos"):
@@ -558,7 +556,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
                     with th.no_grad():
                         policy_actions, policy_log_prob = self._sample_policy(data.observations, data.next_observations)
                     proposed_actions = th.cat([policy_actions, proposed_actions])
-                    uniform_density = th.full_like(policy_log_prob[:1].expand(self.cql_n_actions, -1), log_density)
+                    uniform_density = policy_log_prob.new_full((self.cql_n_actions, n_batch), log_density)
                     log_density = th.cat([policy_log_prob, uniform_density])
                 embedding = self.critic.embed(data.observations)
                 pieces = [(embedding, data.actions)]
@@ -599,7 +597,9 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
                 if self.cql_alpha > 0:
                     assert q_proposed is not None
                     # the margin of "margin" in the critic's own scale: mean|Q(s, a)| per member, shape (n_critics, 1, 1)
-                    margin = self.cql_margin * q_data.detach().abs().mean(dim=-1)[:, None, None]
+                    margin: float | th.Tensor = 0.0
+                    if self.cql_mode == "margin":
+                        margin = self.cql_margin * q_data.detach().abs().mean(dim=-1)[:, None, None]
                     cql_loss = cql_penalty(
                         q_proposed, proposed_actions, q_data, data.actions, self.cql_mode, log_density, margin
                     )
