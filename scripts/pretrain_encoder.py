@@ -6,17 +6,23 @@ representation objective (Park et al., 2024), and save a checkpoint that the pol
 Example (the paper: 50 demonstrations, 50K gradient steps)::
 
     python scripts/pretrain_encoder.py --demos demos/vacuum_grasp_50.hdf5 --out encoders/hilp_vacuum_grasp.pt --steps 50000
+
+A run saves its training state every ``--checkpoint-every`` steps (``<out>.state``, written atomically); ``--resume``
+continues a stopped run from it, and gives the encoder of an uninterrupted run.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
+import os
 import time
 
 import torch as th
 
 from sb3_simplified_q.common.extractors import save_encoder
-from sb3_simplified_q.common.hilp import pretrain_hilp
+from sb3_simplified_q.common.hilp import HilpTrainer
 from sb3_simplified_q.data.sources import load_demos
 
 
@@ -29,6 +35,29 @@ def image_key_of(dataset, image_key: str | None) -> str:
     if len(candidates) != 1:
         raise ValueError(f"Pass --image-key: the dataset has {len(candidates)} image keys {candidates}")
     return candidates[0]
+
+
+def encoder_metadata(
+    args: argparse.Namespace, image_key: str, images_sha256: str, trainer: HilpTrainer, seconds: float
+) -> dict:
+    """The metadata saved with an encoder: its objective and settings, the demo images' checksum, the losses."""
+    losses = trainer.losses
+    window = max(1, min(100, len(losses) // 10))
+    return {
+        "objective": "hilp",
+        "demos": [str(path) for path in args.demos],
+        "demo_images_sha256": images_sha256,
+        "image_key": image_key,
+        "steps": trainer.step,
+        "batch_size": args.batch_size,
+        "learning_rate": args.lr,
+        "gamma": args.gamma,
+        "expectile": args.expectile,
+        "seed": args.seed,
+        "first_loss": float(sum(losses[:window]) / window) if losses else None,
+        "final_loss": float(sum(losses[-window:]) / window) if losses else None,
+        "seconds": seconds,
+    }
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -51,42 +80,68 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument(
+        "--checkpoint-every", type=int, default=250, help="Steps between two saves of the training state (<out>.state)"
+    )
+    parser.add_argument("--resume", action="store_true", help="Continue from <out>.state when it is there")
+    parser.add_argument(
+        "--snapshots", type=int, nargs="*", default=[], help="Steps at which to also save the encoder as <out stem>_<step>.pt"
+    )
     args = parser.parse_args(argv)
     if args.threads is not None:
         th.set_num_threads(args.threads)
 
     dataset = load_demos(args.demos, filter_key=args.filter_key)
     image_key = image_key_of(dataset, args.image_key)
-    start = time.perf_counter()
-    encoder, losses = pretrain_hilp(
-        dataset,
-        image_key,
-        steps=args.steps,
-        batch_size=args.batch_size,
-        learning_rate=args.lr,
-        gamma=args.gamma,
-        expectile=args.expectile,
-        tau=args.tau,
-        n_ensemble=args.ensemble,
-        p_trajectory_goal=args.p_trajectory_goal,
-        encoder_kwargs=dict(channels=tuple(args.channels), hidden_dim=args.hidden_dim, latent_dim=args.latent_dim),
-        seed=args.seed,
-        device=args.device,
-    )
-    window = max(1, min(100, len(losses) // 10))
-    metadata = {
-        "objective": "hilp",
-        "demos": [str(path) for path in args.demos],
+    settings = {
         "image_key": image_key,
-        "steps": args.steps,
         "batch_size": args.batch_size,
+        "learning_rate": args.lr,
         "gamma": args.gamma,
         "expectile": args.expectile,
-        "first_loss": float(sum(losses[:window]) / window) if losses else None,
-        "final_loss": float(sum(losses[-window:]) / window) if losses else None,
-        "seconds": time.perf_counter() - start,
+        "tau": args.tau,
+        "n_ensemble": args.ensemble,
+        "p_trajectory_goal": args.p_trajectory_goal,
+        "encoder_kwargs": dict(channels=tuple(args.channels), hidden_dim=args.hidden_dim, latent_dim=args.latent_dim),
+        "seed": args.seed,
     }
-    save_encoder(args.out, encoder, metadata)
+    trainer = HilpTrainer(dataset, **settings, device=args.device)
+    images_sha256 = hashlib.sha256(trainer.index.frames.tobytes()).hexdigest()
+    state_path = args.out + ".state"
+    seconds = 0.0
+    if args.resume and os.path.exists(state_path):
+        state = th.load(state_path, map_location=args.device, weights_only=False)
+        if state["settings"] != json.loads(json.dumps(settings)) or state["images_sha256"] != images_sha256:
+            raise ValueError(
+                f"{state_path}: its run had other settings or demo images ({state['settings']}), not {settings}: "
+                "pass the same arguments, or start again without --resume"
+            )
+        trainer.load_state_dict(state["trainer"])
+        seconds = state["seconds"]
+        print(f"Resumed HILP pretraining from {state_path} at step {trainer.step}")
+    snapshots = sorted(step for step in set(args.snapshots) if 0 < step < args.steps)
+    stops = sorted({*range(args.checkpoint_every, args.steps, args.checkpoint_every), *snapshots, args.steps})
+    for stop in stops:
+        if stop <= trainer.step:
+            continue
+        start = time.perf_counter()
+        trainer.train(stop - trainer.step)
+        seconds += time.perf_counter() - start
+        if stop in snapshots:
+            root, ext = os.path.splitext(args.out)
+            snapshot = f"{root}_{stop}{ext or '.pt'}"
+            save_encoder(snapshot, trainer.encoder(), encoder_metadata(args, image_key, images_sha256, trainer, seconds))
+            print(f"step {stop}: saved {snapshot}")
+        if stop < args.steps and args.checkpoint_every > 0:  # the training state, written atomically
+            state = {"trainer": trainer.state_dict(), "settings": json.loads(json.dumps(settings))}
+            state.update(images_sha256=images_sha256, seconds=seconds)
+            tmp = f"{state_path}.tmp"
+            th.save(state, tmp)
+            os.replace(tmp, state_path)
+    metadata = encoder_metadata(args, image_key, images_sha256, trainer, seconds)
+    save_encoder(args.out, trainer.encoder(), metadata)
+    if os.path.exists(state_path):
+        os.remove(state_path)
     print(
         f"HILP pretraining on {dataset.num_episodes} episodes ({len(dataset)} transitions) of {image_key!r}: "
         f"{args.steps} steps in {metadata['seconds']:.0f} s, loss {metadata['first_loss']} -> {metadata['final_loss']}; "

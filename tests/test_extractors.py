@@ -363,3 +363,38 @@ def test_fused_convolutions_give_the_encoders_latents(dtype):
     trained = encoder(images)  # the unfused modules, with a graph
     assert trained.requires_grad
     th.testing.assert_close(trained.detach().float(), unfused)
+
+
+def test_hilp_pretraining_resumes_where_it_stopped(tmp_path, monkeypatch):
+    """A run stopped after its first saved state and resumed gives the encoder of the uninterrupted run."""
+    import scripts.pretrain_encoder as pretrain_script
+
+    demos = tmp_path / "demos.hdf5"
+    write_robomimic_hdf5(demos, moving_square_dataset())
+    common = ["--demos", str(demos), "--steps", "6", "--batch-size", "8", "--checkpoint-every", "3", "--threads", "1"]
+    common += ["--channels", "8", "--hidden-dim", "32", "--latent-dim", "8"]
+    pretrain_main([*common, "--out", str(tmp_path / "whole.pt")])
+
+    calls = {"n": 0}
+    original = pretrain_script.HilpTrainer.train
+
+    def stopping_train(self, steps):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt  # the run is killed after its state at step 3 was written
+        return original(self, steps)
+
+    monkeypatch.setattr(pretrain_script.HilpTrainer, "train", stopping_train)
+    out = tmp_path / "resumed.pt"
+    with pytest.raises(KeyboardInterrupt):
+        pretrain_main([*common, "--out", str(out), "--snapshots", "3"])
+    assert (tmp_path / "resumed.pt.state").exists() and not out.exists()
+    assert th.load(tmp_path / "resumed_3.pt", weights_only=True)["metadata"]["steps"] == 3
+    monkeypatch.setattr(pretrain_script.HilpTrainer, "train", original)
+    with pytest.raises(ValueError, match="other settings"):
+        pretrain_main([*common[:4], "--batch-size", "4", *common[6:], "--out", str(out), "--resume"])
+    metadata = pretrain_main([*common, "--out", str(out), "--resume"])
+    assert metadata["steps"] == 6 and not (tmp_path / "resumed.pt.state").exists()
+    whole = load_encoder(tmp_path / "whole.pt").state_dict()
+    resumed = load_encoder(out).state_dict()
+    assert all(th.equal(whole[key], resumed[key]) for key in whole)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -124,69 +125,124 @@ class FrameIndex:
         return states, states + 1, goals, (states == goals).astype(np.float32)
 
 
-def pretrain_hilp(
-    dataset: DemoDataset,
-    image_key: str,
-    steps: int,
-    batch_size: int = 256,
-    learning_rate: float = 3e-4,
-    gamma: float = 0.99,
-    expectile: float = 0.95,
-    tau: float = 0.005,
-    n_ensemble: int = 2,
-    p_trajectory_goal: float = 0.625,
-    encoder_kwargs: dict | None = None,
-    seed: int = 0,
-    device: th.device | str = "cpu",
-) -> tuple[ImageEncoder, list[float]]:
+class HilpTrainer:
     """
-    Pretrain an ``ImageEncoder`` with the HILP objective on the images of demonstrations (HILP's defaults: expectile
-    0.95, discount 0.99, polyak 0.005, two representations, 62.5% trajectory goals).
+    HILP pretraining of an ``ImageEncoder`` on the images of demonstrations, resumable: ``state_dict`` holds the
+    representations, their targets, the optimizer, the sampling generator, the step and the losses, so a run stopped
+    after ``k`` steps and continued from its state gives the run of ``k + m`` steps (HILP's defaults: expectile 0.95,
+    discount 0.99, polyak 0.005, two representations, 62.5% trajectory goals).
 
     :param dataset: Demonstrations (e.g. ``load_robomimic_hdf5``)
     :param image_key: Observation key of the images
-    :param steps: Gradient steps
     :param batch_size: Transitions per step
     :param learning_rate: Adam learning rate
     :param gamma: Discount of the goal-reaching problem
     :param expectile: Expectile of the value regression
     :param tau: Polyak coefficient of the target representations
-    :param n_ensemble: Number of representations (the first one is returned)
+    :param n_ensemble: Number of representations (the first one is the encoder)
     :param p_trajectory_goal: Probability of a goal from the same trajectory (else a random frame)
     :param encoder_kwargs: ``channels``, ``hidden_dim``, ``latent_dim`` of the ``ImageEncoder``
     :param seed: Seed of the initialisation and of the sampling
     :param device: Torch device
-    :return: The first representation and the loss of every step
     """
-    index = FrameIndex.from_dataset(dataset, image_key)
-    rng = np.random.default_rng(seed)
-    th.manual_seed(seed)
-    encoders = th.nn.ModuleList(
-        ImageEncoder(index.frames.shape[1:], **(encoder_kwargs or {}))
-        for _ in range(n_ensemble)  # type: ignore[arg-type]
-    ).to(device)
-    targets = copy.deepcopy(encoders).requires_grad_(False)
-    optimizer = th.optim.Adam(encoders.parameters(), lr=learning_rate)
-    frames = th.as_tensor(index.frames, device=device)
 
-    def represent(networks: th.nn.ModuleList, frame_ids: np.ndarray) -> th.Tensor:
-        images = frames[th.as_tensor(frame_ids, device=device)].float() / 255.0
+    def __init__(
+        self,
+        dataset: DemoDataset,
+        image_key: str,
+        batch_size: int = 256,
+        learning_rate: float = 3e-4,
+        gamma: float = 0.99,
+        expectile: float = 0.95,
+        tau: float = 0.005,
+        n_ensemble: int = 2,
+        p_trajectory_goal: float = 0.625,
+        encoder_kwargs: dict | None = None,
+        seed: int = 0,
+        device: th.device | str = "cpu",
+    ):
+        self.index = FrameIndex.from_dataset(dataset, image_key)
+        self.batch_size, self.gamma, self.expectile, self.tau = batch_size, gamma, expectile, tau
+        self.p_trajectory_goal, self.device = p_trajectory_goal, th.device(device)
+        self.rng = np.random.default_rng(seed)
+        th.manual_seed(seed)
+        self.encoders = th.nn.ModuleList(
+            ImageEncoder(self.index.frames.shape[1:], **(encoder_kwargs or {}))  # type: ignore[arg-type]
+            for _ in range(n_ensemble)
+        ).to(self.device)
+        self.targets = copy.deepcopy(self.encoders).requires_grad_(False)
+        self.optimizer = th.optim.Adam(self.encoders.parameters(), lr=learning_rate)
+        self.frames = th.as_tensor(self.index.frames, device=self.device)
+        self.step = 0
+        self.losses: list[float] = []
+
+    def _represent(self, networks: th.nn.ModuleList, frame_ids: np.ndarray) -> th.Tensor:
+        images = self.frames[th.as_tensor(frame_ids, device=self.device)].float() / 255.0
         return th.stack([network(images) for network in networks])
 
-    losses = []
-    for _ in range(steps):
-        states, next_states, goals, successes = index.sample(batch_size, rng, gamma, p_trajectory_goal)
-        phi_s, phi_g = represent(encoders, np.concatenate([states, goals])).split(batch_size, dim=1)
-        with th.no_grad():
-            target_s, target_next, target_g = represent(targets, np.concatenate([states, next_states, goals])).split(
-                batch_size, dim=1
+    def train(self, steps: int) -> list[float]:
+        """
+        :param steps: Gradient steps to take
+        :return: The loss of each of them
+        """
+        batch_size, device = self.batch_size, self.device
+        losses = []
+        for _ in range(steps):
+            states, next_states, goals, successes = self.index.sample(batch_size, self.rng, self.gamma, self.p_trajectory_goal)
+            phi_s, phi_g = self._represent(self.encoders, np.concatenate([states, goals])).split(batch_size, dim=1)
+            with th.no_grad():
+                target_s, target_next, target_g = self._represent(
+                    self.targets, np.concatenate([states, next_states, goals])
+                ).split(batch_size, dim=1)
+            loss = hilp_value_loss(
+                phi_s, phi_g, target_s, target_next, target_g, th.as_tensor(successes, device=device), self.gamma, self.expectile
             )
-        loss = hilp_value_loss(
-            phi_s, phi_g, target_s, target_next, target_g, th.as_tensor(successes, device=device), gamma, expectile
-        )
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        polyak_update(encoders.parameters(), targets.parameters(), tau)
-        losses.append(loss.item())
-    return encoders[0].cpu(), losses
+            self.optimizer.zero_grad()
+            loss.backward()
+            self.optimizer.step()
+            polyak_update(self.encoders.parameters(), self.targets.parameters(), self.tau)
+            losses.append(loss.item())
+        self.step += steps
+        self.losses += losses
+        return losses
+
+    def encoder(self) -> ImageEncoder:
+        """:return: A copy of the first representation, on the CPU"""
+        return copy.deepcopy(self.encoders[0]).cpu()
+
+    def state_dict(self) -> dict[str, Any]:
+        """:return: Everything a resumed run needs (tensors, the generator's state, the step and the losses)"""
+        return {
+            "encoders": self.encoders.state_dict(),
+            "targets": self.targets.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "rng": self.rng.bit_generator.state,
+            "torch_rng": th.get_rng_state(),
+            "step": self.step,
+            "losses": list(self.losses),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """:param state: A ``state_dict`` of a trainer with the same settings"""
+        self.encoders.load_state_dict(state["encoders"])
+        self.targets.load_state_dict(state["targets"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.rng.bit_generator.state = state["rng"]
+        th.set_rng_state(state["torch_rng"])
+        self.step, self.losses = int(state["step"]), list(state["losses"])
+
+
+def pretrain_hilp(dataset: DemoDataset, image_key: str, steps: int, **kwargs: Any) -> tuple[ImageEncoder, list[float]]:
+    """
+    Pretrain an ``ImageEncoder`` with the HILP objective on the images of demonstrations, in one go (``HilpTrainer``
+    for a resumable run).
+
+    :param dataset: Demonstrations (e.g. ``load_robomimic_hdf5``)
+    :param image_key: Observation key of the images
+    :param steps: Gradient steps
+    :param kwargs: The other arguments of ``HilpTrainer``
+    :return: The first representation and the loss of every step
+    """
+    trainer = HilpTrainer(dataset, image_key, **kwargs)
+    trainer.train(steps)
+    return trainer.encoder(), trainer.losses
