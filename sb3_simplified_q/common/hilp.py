@@ -194,9 +194,8 @@ class HilpTrainer:
                 target_s, target_next, target_g = self._represent(
                     self.targets, np.concatenate([states, next_states, goals])
                 ).split(batch_size, dim=1)
-            loss = hilp_value_loss(
-                phi_s, phi_g, target_s, target_next, target_g, th.as_tensor(successes, device=device), self.gamma, self.expectile
-            )
+            successes = th.as_tensor(successes, device=device)
+            loss = hilp_value_loss(phi_s, phi_g, target_s, target_next, target_g, successes, self.gamma, self.expectile)
             self.optimizer.zero_grad()
             loss.backward()
             self.optimizer.step()
