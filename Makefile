@@ -2,7 +2,7 @@ PYTHON ?= python
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: install test lint run bench format mutation
+.PHONY: install test lint run bench format mutation encoder
 
 # The pinned CPU build of torch goes first: a bare `torch` requirement would pull a CUDA build.
 install:
@@ -22,6 +22,15 @@ format:
 
 run: install
 	$(PYTHON) scripts/main_job.py
+
+# The shipped HILP encoder of the grasping env's wrist images (sb3_simplified_q/encoders/, docs/image_pipeline.md):
+# 50 scripted demos (seed 0), recorded when missing, then the pretraining; the manifest beside it has this command.
+# Resumable (--resume): a stopped run continues from its saved state.
+ENCODER_STEPS ?= 1200
+encoder: install
+	$(PYTHON) scripts/pretrain_encoder.py --demos demos/VacuumGrasp-v0_50.hdf5 --env VacuumGrasp-v0 \
+		--env-kwargs '{"obs_mode": "image"}' --demo-seed 0 --out sb3_simplified_q/encoders/hilp_vacuum_grasp.pt \
+		--steps $(ENCODER_STEPS) --batch-size 128 --threads 1 --manifest --resume
 
 bench:
 	$(PYTHON) scripts/bench_learner.py

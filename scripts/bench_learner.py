@@ -326,7 +326,7 @@ def main() -> None:
         env = BenchEnv(image=False)
         models = {
             "SimplifiedQ": SimplifiedQ(
-                "MlpPolicy", env, batch_size=batch, policy_kwargs=dict(net_arch=width), seed=0, **PAPER
+                "MlpPolicy", env, batch_size=batch, policy_kwargs=dict(net_arch=width, mixed_precision=None), seed=0, **PAPER
             ),
             "SAC": SAC("MlpPolicy", env, batch_size=batch, policy_kwargs=dict(net_arch=width), seed=0),
             "CrossQ": CrossQ("MlpPolicy", env, batch_size=batch, policy_kwargs=dict(net_arch=width), seed=0),
@@ -358,6 +358,7 @@ def main() -> None:
     def frozen(
         batch: int, optimizer_kwargs: dict | None = None, optimizer_class: type = th.optim.Adam, **kwargs
     ) -> SimplifiedQ:
+        kwargs.setdefault("mixed_precision", None)  # float32 unless asked ("auto" would pick by the CPU)
         policy_kwargs = image_policy_kwargs("frozen", checkpoint, **kwargs)
         policy_kwargs.update(optimizer_class=optimizer_class, optimizer_kwargs=optimizer_kwargs or {})
         return SimplifiedQ(
@@ -406,7 +407,9 @@ def main() -> None:
         e2e_kwargs = dict(batch_size=batch, buffer_size=5000, seed=0, **PAPER)
         models = {
             "frozen-cache": frozen(batch),
-            "e2e": SimplifiedQ("MultiInputPolicy", image_env, policy_kwargs=image_policy_kwargs("e2e"), **e2e_kwargs),
+            "e2e": SimplifiedQ(
+                "MultiInputPolicy", image_env, policy_kwargs=image_policy_kwargs("e2e", mixed_precision=None), **e2e_kwargs
+            ),
         }
         if bf16:
             models["frozen-cache-bf16"] = frozen(batch, mixed_precision="bf16")
@@ -520,6 +523,7 @@ def study_update_line(repeats: int, batch: int = 256) -> str:
     """Updates per second of the robomimic study's algorithms and CQL forms (block [f]), and their ratio to SAC."""
     env = BenchEnv(image=False)
     arch = {"net_arch": {"pi": [64, 64], "qf": [256, 256]}, "activation_fn": nn.Tanh, "critic_activation_fn": nn.ReLU}
+    arch["mixed_precision"] = None  # float32, as SAC
     study = {"batch_size": batch, "seed": 0, "ent_coef": 0.01}
     forms = {
         "SQ weighted": {"cql_mode": "weighted"},

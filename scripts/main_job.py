@@ -1,7 +1,9 @@
 """
 The main job (``make run``): Simplified Q, offline then online, on the vacuum-grasping env at CPU scale. By default
-it runs the privileged-state mode (``VacuumGraspState-v0``); ``--obs-mode image`` runs the wrist-camera images
-(``VacuumGrasp-v0``), which do not learn to grasp inside the CPU budget (see ``docs/zoo_and_main_job.md``).
+it runs the paper's image agent: the wrist camera's 64x64 image with the proprioception and the vacuum reading
+(``VacuumGrasp-v0``), encoded by the shipped frozen HILP encoder (``shipped:hilp_vacuum_grasp``, ``make encoder``)
+whose latents are cached in the replay buffer, with the paper's online learning rate for a frozen encoder (5e-5).
+``--obs-mode state`` runs the privileged-state mode (``VacuumGraspState-v0``), which only a simulator has.
 
 1. records 50 scripted demos into ``demos/<env id>_50.hdf5`` unless the file is there;
 2. trains Simplified Q offline on them, then online for a number of attempts, with a progress bar and atomic
@@ -48,6 +50,7 @@ from sb3_simplified_q.common.callbacks import (
     resume_from,
 )
 from sb3_simplified_q.common.diagnostics import sample_state_actions
+from sb3_simplified_q.common.extractors import image_policy_kwargs
 from sb3_simplified_q.common.performance import keep_freed_memory
 from sb3_simplified_q.common.plotting import (
     diagnostic_figures,
@@ -56,6 +59,7 @@ from sb3_simplified_q.common.plotting import (
     plot_training_diagnostics,
 )
 from sb3_simplified_q.data.datasets import RecordEpisodes, write_robomimic_hdf5
+from sb3_simplified_q.data.latent_cache import LatentCacheReplayBuffer
 from sb3_simplified_q.data.sources import source_format
 from sb3_simplified_q.envs import ensure_demos
 
@@ -71,6 +75,8 @@ ENVS: dict[str, tuple[str, dict[str, Any]]] = {
     "state": ("VacuumGraspState-v0", {"obs_mode": "state"}),
     "image": ("VacuumGrasp-v0", {"obs_mode": "image"}),
 }
+#: The image agent's encoder: the shipped HILP encoder (sb3_simplified_q/encoders/)
+DEFAULT_ENCODER = "shipped:hilp_vacuum_grasp"
 #: CPU-scale hyperparameters of Simplified Q shared by both modes (the paper's are in zoo_configs/simplified_q.yml)
 CPU_HYPERPARAMS: dict[str, Any] = {
     "learning_rate": 3e-4,
@@ -94,25 +100,44 @@ CPU_HYPERPARAMS: dict[str, Any] = {
         "critic_activation_fn": nn.ReLU,
     },
 }
-#: Per-mode changes: the image agent trains its encoders end to end, so its updates cost far more
-MODE_HYPERPARAMS: dict[str, dict[str, Any]] = {"state": {}, "image": {"batch_size": 128, "gradient_steps": 20}}
+#: Per-mode changes: the image agent's frozen encoder and latent cache, and the paper's online learning rate for a
+#: frozen encoder ("a smaller learning rate 0.00005 for online RL with frozen image encoder as we found that using
+#: same learning rate is less stable", its appendix; measured here too, docs/results.md)
+MODE_HYPERPARAMS: dict[str, dict[str, Any]] = {
+    "state": {},
+    "image": {"online_learning_rate": 5e-5, "replay_buffer_class": LatentCacheReplayBuffer},
+}
 #: Per-mode defaults of the phases (offline gradient steps, online attempts)
-MODE_PHASES: dict[str, tuple[int, int]] = {"state": (5000, 200), "image": (1200, 40)}
+MODE_PHASES: dict[str, tuple[int, int]] = {"state": (5000, 200), "image": (5000, 200)}
 
 
 #: With --async-learning: one update per env step at most, each attempt at most one attempt behind that schedule
 ASYNC_HYPERPARAMS: dict[str, Any] = {"async_learning": True, "async_utd": 1.0, "async_max_lag": 60}
 
 
-def hyperparameters(obs_mode: str, async_learning: bool = False) -> dict[str, Any]:
-    """The algorithm's keyword arguments of an observation mode (serial, or asynchronous acting and learning)."""
-    return {**CPU_HYPERPARAMS, **MODE_HYPERPARAMS[obs_mode], **(ASYNC_HYPERPARAMS if async_learning else {})}
+def hyperparameters(obs_mode: str, async_learning: bool = False, encoder: str = DEFAULT_ENCODER) -> dict[str, Any]:
+    """
+    The algorithm's keyword arguments of an observation mode (serial, or asynchronous acting and learning).
+
+    :param obs_mode: ``"state"`` or ``"image"``
+    :param async_learning: Whether acting and learning run at the same time
+    :param encoder: The image mode's frozen encoder (a checkpoint, or ``"shipped:<name>"``)
+    """
+    kwargs = {**CPU_HYPERPARAMS, **MODE_HYPERPARAMS[obs_mode], **(ASYNC_HYPERPARAMS if async_learning else {})}
+    if obs_mode == "image":  # the study's MLP widths on the frozen encoder's latent
+        arch = CPU_HYPERPARAMS["policy_kwargs"]["net_arch"]
+        image = image_policy_kwargs("frozen", encoder, actor_arch=tuple(arch["pi"]), critic_arch=tuple(arch["qf"]))
+        kwargs["policy_kwargs"] = {**kwargs["policy_kwargs"], **image}
+    return kwargs
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default="results/main_job", help="Results folder")
-    parser.add_argument("--obs-mode", default="state", choices=sorted(ENVS), help="Privileged state or wrist images")
+    parser.add_argument("--obs-mode", default="image", choices=sorted(ENVS), help="Wrist images or privileged state")
+    parser.add_argument(
+        "--encoder", default=DEFAULT_ENCODER, help="Image mode: the frozen encoder (a checkpoint, or shipped:<name>)"
+    )
     parser.add_argument(
         "--demos",
         default=None,
@@ -125,8 +150,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help=f"Write the online attempts (success flags included) to <out>/{ONLINE_EPISODES} (robomimic HDF5)",
     )
     parser.add_argument("--n-demos", type=int, default=50, help="Number of demos to record when the file is missing")
-    parser.add_argument("--offline-steps", type=int, default=None, help="Offline gradient steps (state 5000, image 1200)")
-    parser.add_argument("--episodes", type=int, default=None, help="Online attempts of 60 steps at most (state 200, image 40)")
+    parser.add_argument("--offline-steps", type=int, default=None, help="Offline gradient steps (5000)")
+    parser.add_argument("--episodes", type=int, default=None, help="Online attempts of 60 steps at most (200)")
     parser.add_argument("--eval-episodes", type=int, default=50, help="Attempts of each held-out evaluation")
     parser.add_argument("--eval-every", type=int, default=50, help="Online attempts between two evaluations (0: none)")
     parser.add_argument("--seed", type=int, default=0, help="Seed of the run")
@@ -175,7 +200,7 @@ def train(args: argparse.Namespace, out: str) -> tuple[SimplifiedQ, dict[str, fl
             demos=os.path.abspath(args.demos) if source_format(args.demos)[0] == "hdf5" else args.demos,  # any folder
             offline_gradient_steps=args.offline_steps,
             seed=args.seed,
-            **hyperparameters(args.obs_mode, args.async_learning),
+            **hyperparameters(args.obs_mode, args.async_learning, args.encoder),
         )
     model.set_logger(configure(out, ["csv"]))
     env_id, env_kwargs = ENVS[args.obs_mode]
@@ -255,13 +280,21 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ensure_demos(args.demos, env_id, env_kwargs, n=args.n_demos, seed=0)
     demo_s = time.time() - demo_start
 
-    algo_kwargs = hyperparameters(args.obs_mode, args.async_learning)
+    algo_kwargs = hyperparameters(args.obs_mode, args.async_learning, args.encoder)
     config = {"env_id": env_id, "env_kwargs": env_kwargs, "algo": "simplified_q", **vars(args), **algo_kwargs}
     config["policy_kwargs"] = {key: getattr(value, "__name__", value) for key, value in algo_kwargs["policy_kwargs"].items()}
-    with open(os.path.join(out, "config.json"), "w") as file:
-        json.dump(config, file, indent=2, default=str)
+    config["replay_buffer_class"] = getattr(algo_kwargs.get("replay_buffer_class"), "__name__", None)
 
+    def write_config() -> None:
+        with open(os.path.join(out, "config.json"), "w") as file:
+            json.dump(config, file, indent=2, default=str)
+
+    write_config()
     model, times, evaluations = train(args, out)
+    # what mixed_precision="auto" picked on this machine (bf16 where the CPU runs it natively, else float32)
+    precision = {"setting": model.policy_kwargs.get("mixed_precision"), "used": model.policy.mixed_precision or "float32"}
+    config["mixed_precision"] = precision
+    write_config()
     results = evaluations[-1]
     paths = figures(model, out, evaluations)
 
@@ -271,6 +304,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "env_id": env_id,
         "env_kwargs": env_kwargs,
         "algo": "simplified_q",
+        "obs_mode": args.obs_mode,
+        "encoder": args.encoder if args.obs_mode == "image" else None,
+        "mixed_precision": precision,
         "evaluate_command": f"python scripts/evaluate.py --algo simplified_q --model {os.path.join(out, 'model.zip')} "
         f"--env {env_id} --n {args.eval_episodes} --seed {EVAL_SEED}",
         "seed": args.seed,
@@ -294,6 +330,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "machine": {
             "cpus": os.cpu_count(),
             "torch_threads": th.get_num_threads(),
+            "cpu_capability": th.backends.cpu.get_cpu_capability(),
             "load_average_start": load_start,
             "load_average_end": os.getloadavg()[0],
             "python": platform.python_version(),
@@ -305,7 +342,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     with open(summary_path, "w") as file:
         json.dump(summary, file, indent=2)
     print(
-        f"\nSimplified Q on {env_id}: success rate {summary['success_rate']:.0%}, P-stop rate {summary['p_stop_rate']:.0%} "
+        f"\nSimplified Q ({args.obs_mode} mode, {precision['used']}) on {env_id}: success rate {summary['success_rate']:.0%}, "
+        f"P-stop rate {summary['p_stop_rate']:.0%} "
         f"over {args.eval_episodes} attempts; wall time {summary['wall_time_s'] / 60:.1f} min"
     )
     print(f"Results in {out}:")

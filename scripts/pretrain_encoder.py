@@ -17,11 +17,13 @@ import argparse
 import hashlib
 import json
 import os
+import shlex
+import sys
 import time
 
 import torch as th
 
-from sb3_simplified_q.common.extractors import save_encoder
+from sb3_simplified_q.common.extractors import save_encoder, write_manifest
 from sb3_simplified_q.common.hilp import HilpTrainer
 from sb3_simplified_q.data.sources import load_demos
 
@@ -81,6 +83,18 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument(
+        "--env", default=None, help="Record the demos with this env's scripted demonstrator when --demos is missing"
+    )
+    parser.add_argument("--env-kwargs", default="{}", help="JSON keyword arguments of --env")
+    parser.add_argument("--n-demos", type=int, default=50, help="Demos to record (with --env)")
+    parser.add_argument("--demo-seed", type=int, default=0, help="Seed of the recorded demos (with --env)")
+    parser.add_argument(
+        "--manifest",
+        action="store_true",
+        help="Also write <out stem>.json: the command, the demos' seed and checksum, the checkpoint's SHA-256 "
+        "(what load_encoder checks; the shipped encoders have one)",
+    )
+    parser.add_argument(
         "--checkpoint-every", type=int, default=250, help="Steps between two saves of the training state (<out>.state)"
     )
     parser.add_argument("--resume", action="store_true", help="Continue from <out>.state when it is there")
@@ -91,6 +105,12 @@ def main(argv: list[str] | None = None) -> dict:
     if args.threads is not None:
         th.set_num_threads(args.threads)
 
+    if args.env is not None:
+        if len(args.demos) != 1:
+            raise ValueError("--env records one demo file: pass one --demos path")
+        from sb3_simplified_q.envs import ensure_demos
+
+        ensure_demos(args.demos[0], args.env, json.loads(args.env_kwargs), n=args.n_demos, seed=args.demo_seed)
     dataset = load_demos(args.demos, filter_key=args.filter_key)
     image_key = image_key_of(dataset, args.image_key)
     settings = {
@@ -142,6 +162,13 @@ def main(argv: list[str] | None = None) -> dict:
     save_encoder(args.out, trainer.encoder(), metadata)
     if os.path.exists(state_path):
         os.remove(state_path)
+    if args.manifest:
+        command = ["python", "scripts/pretrain_encoder.py", *(sys.argv[1:] if argv is None else argv)]
+        demos = {"demos": [os.path.basename(str(path)) for path in args.demos], "demo_images_sha256": images_sha256}
+        if args.env is not None:
+            demos.update(env=args.env, env_kwargs=json.loads(args.env_kwargs), n_demos=args.n_demos, demo_seed=args.demo_seed)
+        training = {key: metadata[key] for key in ("steps", "batch_size", "learning_rate", "seed", "final_loss", "seconds")}
+        write_manifest(args.out, command=shlex.join(command), **demos, training=training)
     print(
         f"HILP pretraining on {dataset.num_episodes} episodes ({len(dataset)} transitions) of {image_key!r}: "
         f"{args.steps} steps in {metadata['seconds']:.0f} s, loss {metadata['first_loss']} -> {metadata['final_loss']}; "

@@ -10,6 +10,30 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 th.set_num_threads(1)
 
+from sb3_simplified_q.common import performance  # noqa: E402
+
+#: What ``mixed_precision="auto"`` picks on this machine's CPU (bf16 where it is native); the replacement below keeps it
+#: as ``.real``, for an import of this module (as ``tests.conftest``) while the fixture is in place
+REAL_AUTO_MIXED_PRECISION = getattr(performance.auto_mixed_precision, "real", performance.auto_mixed_precision)
+
+
+def _float32(device) -> None:
+    return None
+
+
+_float32.real = REAL_AUTO_MIXED_PRECISION
+
+
+@pytest.fixture(autouse=True)
+def float32_unless_asked(monkeypatch):
+    """
+    ``mixed_precision="auto"`` (the models' default) resolves to float32 in the tests, whatever the CPU of the machine
+    that runs them: the tests' tolerances and learning thresholds were measured in float32, and the CPU changes from one
+    machine to the next. The tests of ``"auto"`` itself restore ``REAL_AUTO_MIXED_PRECISION``; the bf16 path has its own
+    tests (``mixed_precision="bf16"``).
+    """
+    monkeypatch.setattr(performance, "auto_mixed_precision", _float32)
+
 
 class DictImageEnv(gym.Env):
     """A tiny Dict env shaped like the grasp task: a 64x64x3 uint8 image, a vector and a scalar, Box actions."""

@@ -398,3 +398,40 @@ def test_hilp_pretraining_resumes_where_it_stopped(tmp_path, monkeypatch):
     whole = load_encoder(tmp_path / "whole.pt").state_dict()
     resumed = load_encoder(out).state_dict()
     assert all(th.equal(whole[key], resumed[key]) for key in whole)
+
+
+def test_encoder_manifest_checks_checksum_and_configuration(tmp_path):
+    """A checkpoint with a manifest loads only as written: a changed byte or another configuration is a named error."""
+    from sb3_simplified_q.common.extractors import manifest_path, save_encoder, write_manifest
+
+    path = tmp_path / "enc.pt"
+    save_encoder(path, ImageEncoder((3, 16, 16), channels=(4,), hidden_dim=8, latent_dim=4), {"steps": 0})
+    manifest = write_manifest(path, command="python scripts/pretrain_encoder.py ...", demo_seed=0)
+    assert manifest["config"]["channels"] == [4] and len(manifest["sha256"]) == 64
+    assert load_encoder(path).latent_dim == 4
+    text = manifest_path(path).read_text()
+    manifest_path(path).write_text(text.replace('"latent_dim": 4', '"latent_dim": 5'))
+    with pytest.raises(ValueError, match="configuration"):
+        load_encoder(path)
+    manifest_path(path).write_text(text)
+    with open(path, "ab") as file:
+        file.write(b"\0")
+    with pytest.raises(ValueError, match="SHA-256"):
+        load_encoder(path)
+    with pytest.raises(FileNotFoundError, match="No shipped encoder 'missing'"):
+        load_encoder("shipped:missing")
+
+
+def test_shipped_encoders_load_and_match_their_manifests():
+    """Every encoder the package ships loads by its name (checked against its manifest) and says how it was made."""
+    import json
+
+    from sb3_simplified_q import encoders
+
+    names = encoders.shipped_encoders()
+    assert encoders.VACUUM_GRASP in names
+    for name in names:
+        encoder = load_encoder(f"shipped:{name}")
+        manifest = json.loads(encoders.shipped_encoder_path(name).with_suffix(".json").read_text())
+        assert manifest["command"].startswith("python scripts/pretrain_encoder.py")
+        assert manifest["config"]["latent_dim"] == encoder.latent_dim and "demo_seed" in manifest

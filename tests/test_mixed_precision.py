@@ -570,3 +570,47 @@ def test_bf16_warns_where_the_device_emulates_it(monkeypatch, native, algo):
     assert len(messages) == (0 if native else 1)
     if not native:
         assert "mixed_precision=None" in messages[0] and "cpu" in messages[0]
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_auto_mixed_precision_is_the_devices_native_precision(monkeypatch, native, tmp_path):
+    """``"auto"`` (the default) runs bf16 where the device has native bf16, float32 elsewhere, and is resolved again on
+    load; an explicit setting is kept."""
+    from sb3_simplified_q import BC
+    from sb3_simplified_q.common import performance
+    from tests.conftest import REAL_AUTO_MIXED_PRECISION
+
+    monkeypatch.setattr(performance, "auto_mixed_precision", REAL_AUTO_MIXED_PRECISION)
+    monkeypatch.setattr(performance, "native_bf16", lambda device: native)
+    expected = "bf16" if native else None
+    for algo in (SimplifiedQ, BC):
+        default = algo("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(net_arch=[8]), seed=0)
+        assert default.policy.mixed_precision == expected
+        assert default.policy_kwargs["mixed_precision"] == "auto"  # the setting is saved, not its value here
+        forced = algo("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(net_arch=[8], mixed_precision=None), seed=0)
+        assert forced.policy.mixed_precision is None
+        default.save(tmp_path / "auto")
+        monkeypatch.setattr(performance, "native_bf16", lambda device: not native)  # loaded on the other kind of CPU
+        assert algo.load(tmp_path / "auto").policy.mixed_precision == ("bf16" if not native else None)
+        monkeypatch.setattr(performance, "native_bf16", lambda device: native)
+    if native:
+        mlp = default.policy.actor.latent_pi
+        assert isinstance(mlp, MixedPrecisionSequential) and mlp.autocast_dtype == th.bfloat16
+
+
+def test_auto_mixed_precision_reads_this_cpu():
+    from sb3_simplified_q.common import performance
+    from tests.conftest import REAL_AUTO_MIXED_PRECISION
+
+    assert REAL_AUTO_MIXED_PRECISION("cpu") == ("bf16" if performance.native_bf16("cpu") else None)
+    assert performance.resolve_mixed_precision("bf16", "cpu") == "bf16"
+    assert performance.resolve_mixed_precision(None, "cpu") is None
+
+
+def test_auto_mixed_precision_leaves_other_policies_alone():
+    from stable_baselines3.sac.policies import SACPolicy
+
+    from sb3_simplified_q.common.performance import _takes_mixed_precision
+    from sb3_simplified_q.simplified_q.policies import SimplifiedQPolicy
+
+    assert _takes_mixed_precision(SimplifiedQPolicy) and not _takes_mixed_precision(SACPolicy)

@@ -183,6 +183,7 @@ def test_main_job_and_resume(tmp_path, minari_store):
     demos = str(tmp_path / "state_2.hdf5")
     argv = ["--out", str(out), "--demos", demos, "--n-demos", "2", "--offline-steps", "4", "--eval-episodes", "1"]
     argv += ["--no-progress", "--checkpoint-freq", "30", "--threads", "1", "--eval-every", "1", "--diag-freq", "20"]
+    argv += ["--obs-mode", "state"]
     summary = main_job.main([*argv, "--episodes", "1", "--record-episodes"])
     # the run's online attempt, with its success flag, exported to Minari and read back by minari
     online = load_robomimic_hdf5(out / "online_episodes.hdf5")
@@ -217,12 +218,36 @@ def test_main_job_and_resume(tmp_path, minari_store):
     assert [e["episodes"] for e in resumed["evaluations"]] == [2]  # its own process's evaluation only
 
 
+def test_main_job_image_mode_runs_the_frozen_encoder_on_cached_latents(tmp_path):
+    """The default mode: wrist images through a frozen encoder (here a small one made for the test), latents cached,
+    the paper's online learning rate; config.json and summary.json say which mode and precision ran."""
+    from sb3_simplified_q.common.extractors import ImageEncoder, save_encoder, write_manifest
+    from sb3_simplified_q.data.latent_cache import LatentCacheReplayBuffer
+
+    encoder = tmp_path / "encoder.pt"
+    save_encoder(encoder, ImageEncoder((3, 64, 64), channels=(4,), hidden_dim=8, latent_dim=4))
+    write_manifest(encoder, command="(a test's encoder)")
+    main_job = load_script("main_job")
+    out = tmp_path / "main"
+    argv = ["--out", str(out), "--demos", str(tmp_path / "image_2.hdf5"), "--n-demos", "2", "--offline-steps", "4"]
+    argv += ["--eval-episodes", "1", "--no-progress", "--threads", "1", "--eval-every", "0", "--episodes", "1"]
+    summary = main_job.main([*argv, "--diag-freq", "20", "--encoder", str(encoder)])
+    config = json.loads((out / "config.json").read_text())
+    assert summary["env_id"] == config["env_id"] == "VacuumGrasp-v0" and summary["obs_mode"] == "image"
+    assert config["online_learning_rate"] == 5e-5 and config["replay_buffer_class"] == "LatentCacheReplayBuffer"
+    assert config["mixed_precision"] == summary["mixed_precision"] == {"setting": "auto", "used": "float32"}
+    model = SimplifiedQ.load(out / "model.zip")
+    assert model.policy.actor.features_extractor.encoder_mode == "frozen"
+    assert isinstance(model.replay_buffer, LatentCacheReplayBuffer) or model.replay_buffer is None
+    assert summary["online_episodes"] == 1 and summary["offline_gradient_steps"] == 4
+
+
 def test_main_job_async_learning(tmp_path):
     main_job = load_script("main_job")
     out = tmp_path / "main"
     argv = ["--out", str(out), "--demos", str(tmp_path / "state_2.hdf5"), "--n-demos", "2", "--offline-steps", "4"]
     argv += ["--eval-episodes", "1", "--no-progress", "--threads", "1", "--eval-every", "0", "--episodes", "2"]
-    argv += ["--diag-freq", "20"]
+    argv += ["--diag-freq", "20", "--obs-mode", "state"]
     summary = main_job.main([*argv, "--async-learning"])
     config = json.loads((out / "config.json").read_text())
     assert config["async_learning"] is True and config["async_max_lag"] == 60

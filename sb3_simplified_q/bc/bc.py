@@ -14,7 +14,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 
 from sb3_simplified_q.bc.policies import BCPolicy, CnnBCPolicy, MultiInputBCPolicy
 from sb3_simplified_q.common.offline import DemoSource, OfflinePhaseMixin, demo_paths
-from sb3_simplified_q.common.performance import warn_if_emulated_bf16
+from sb3_simplified_q.common.performance import mixed_precision_resolved, warn_if_emulated_bf16
 
 SelfBC = TypeVar("SelfBC", bound="BC")
 
@@ -41,7 +41,9 @@ class BC(OfflinePhaseMixin, OffPolicyAlgorithm):
     :param demo_key_map: Renames dataset observation keys to the env's keys
     :param stats_window_size: Window size for the rollout logging
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
-    :param policy_kwargs: additional arguments to be passed to the policy on creation
+    :param policy_kwargs: additional arguments to be passed to the policy on creation; its ``mixed_precision``
+        defaults to ``"auto"``: bfloat16 where the device runs it natively (AVX-512, AVX512-BF16 or AMX CPUs, Ampere
+        and later GPUs), float32 elsewhere (``common.performance.auto_mixed_precision``), resolved again on ``load``
     :param verbose: Verbosity level: 0 for no output, 1 for info messages, 2 for debug messages
     :param seed: Seed for the pseudo random generators
     :param device: Device (cpu, cuda, ...) on which the code should be run
@@ -109,7 +111,8 @@ class BC(OfflinePhaseMixin, OffPolicyAlgorithm):
             self.replay_buffer_class = (
                 DictDemoReplayBuffer if isinstance(self.observation_space, spaces.Dict) else DemoReplayBuffer
             )
-        super()._setup_model()
+        with mixed_precision_resolved(self):
+            super()._setup_model()
         warn_if_emulated_bf16(self.policy, self.device)
         self._add_demos()
 

@@ -10,6 +10,8 @@ initialisation (``"random"``). A frozen encoder lets the replay buffer cache the
 from __future__ import annotations
 
 import copy
+import hashlib
+import json
 import os
 from pathlib import Path
 from typing import Any
@@ -175,15 +177,86 @@ def save_encoder(path: str | os.PathLike, encoder: ImageEncoder, metadata: dict[
     os.replace(tmp, path)
 
 
+def file_sha256(path: str | os.PathLike) -> str:
+    """:return: The SHA-256 of a file's bytes"""
+    digest = hashlib.sha256()
+    with open(path, "rb") as file:
+        for block in iter(lambda: file.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def manifest_path(path: str | os.PathLike) -> Path:
+    """:return: The manifest of an encoder checkpoint: the same name with ``.json``"""
+    return Path(path).with_suffix(".json")
+
+
+def write_manifest(path: str | os.PathLike, **fields: Any) -> dict[str, Any]:
+    """
+    Write the manifest of an encoder checkpoint (atomically): its SHA-256, its configuration and ``fields`` (the
+    command that made it, the demos' seed, ...). ``load_encoder`` checks a checkpoint against its manifest.
+
+    :param path: The checkpoint (``save_encoder``)
+    :param fields: Other JSON-serialisable entries
+    :return: The manifest
+    """
+    payload = th.load(path, map_location="cpu", weights_only=True)
+    manifest = {
+        "checkpoint": Path(path).name,
+        "sha256": file_sha256(path),
+        "config": json.loads(json.dumps(payload["config"])),
+        **fields,
+    }
+    target = manifest_path(path)
+    tmp = target.with_name(f".{target.name}.tmp")
+    tmp.write_text(json.dumps(manifest, indent=2) + "\n")
+    os.replace(tmp, target)
+    return manifest
+
+
+def check_manifest(path: str | os.PathLike, config: dict[str, Any]) -> dict[str, Any] | None:
+    """
+    Check an encoder checkpoint against its manifest, where it has one.
+
+    :param path: The checkpoint
+    :param config: The configuration the checkpoint holds
+    :return: The manifest, or ``None`` without one
+    :raises ValueError: If the file's checksum or the configuration is not the manifest's
+    """
+    target = manifest_path(path)
+    if not target.exists():
+        return None
+    try:
+        manifest = json.loads(target.read_text())
+    except (OSError, ValueError) as error:
+        raise ValueError(f"{target}: not a readable encoder manifest ({error})") from error
+    sha256 = file_sha256(path)
+    if manifest.get("sha256") != sha256:
+        raise ValueError(
+            f"{os.fspath(path)}: its SHA-256 {sha256} is not the one of its manifest {target.name} "
+            f"({manifest.get('sha256')}): the checkpoint was changed or is corrupt; make it again (`make encoder`)"
+        )
+    stored = json.loads(json.dumps(config))
+    if manifest.get("config") != stored:
+        raise ValueError(
+            f"{os.fspath(path)}: its encoder configuration {stored} is not its manifest's {manifest.get('config')}"
+        )
+    return manifest
+
+
 def load_encoder(path: str | os.PathLike, image_shape: tuple[int, ...] | None = None) -> ImageEncoder:
     """
-    Load an encoder checkpoint written by ``save_encoder``.
+    Load an encoder checkpoint written by ``save_encoder``, checked against its manifest where it has one
+    (``check_manifest``; the shipped encoders all do).
 
-    :param path: Checkpoint file
+    :param path: Checkpoint file, or ``"shipped:<name>"`` (``sb3_simplified_q.encoders``)
     :param image_shape: Expected channel-first image shape (checked when given)
     :return: The encoder, on the CPU
     :raises FileNotFoundError, ValueError: Naming the file and the problem
     """
+    from sb3_simplified_q.encoders import resolve_encoder_checkpoint
+
+    path = resolve_encoder_checkpoint(path)
     if not os.path.exists(path):
         raise FileNotFoundError(f"Encoder checkpoint {os.fspath(path)!r} not found")
     try:
@@ -193,6 +266,7 @@ def load_encoder(path: str | os.PathLike, image_shape: tuple[int, ...] | None = 
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{os.fspath(path)}: not an encoder checkpoint of sb3_simplified_q (see save_encoder)")
     config = payload["config"]
+    check_manifest(path, config)
     if image_shape is not None and tuple(config["image_shape"]) != tuple(image_shape):
         raise ValueError(
             f"{os.fspath(path)}: the encoder was trained on images of shape {tuple(config['image_shape'])}, "
@@ -369,7 +443,7 @@ def image_policy_kwargs(
     encoder_checkpoint: str | os.PathLike | dict[str, str | os.PathLike] | None = None,
     actor_arch: tuple[int, ...] = (64, 64),
     critic_arch: tuple[int, ...] = (2048, 2048),
-    mixed_precision: str | None = None,
+    mixed_precision: str | None = "auto",
     **extractor_kwargs: Any,
 ) -> dict[str, Any]:
     """
@@ -381,7 +455,8 @@ def image_policy_kwargs(
     :param encoder_checkpoint: Pretrained encoder (``scripts/pretrain_encoder.py``), needed by ``"frozen"``
     :param actor_arch: Hidden widths of the actor's MLP
     :param critic_arch: Hidden widths of each critic's MLP
-    :param mixed_precision: ``None`` or ``"bf16"`` (see ``SimplifiedQPolicy``)
+    :param mixed_precision: ``"auto"`` (the algorithm runs bf16 where the device has it natively, else float32),
+        ``None`` (float32) or ``"bf16"`` (see ``SimplifiedQPolicy``)
     :param extractor_kwargs: Other keyword arguments of ``ImageDictExtractor``
     :return: The policy kwargs
     """

@@ -5,9 +5,13 @@ this PyTorch build's oneDNN runs.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
+import inspect
 import warnings
+from collections.abc import Iterator
+from typing import Any
 
 import torch as th
 
@@ -64,6 +68,60 @@ def native_bf16(device: th.device | str) -> bool:
         return bool(th.backends.mkldnn.is_available() and th.ops.mkldnn._is_mkldnn_bf16_supported())
     except (AttributeError, RuntimeError):
         return False
+
+
+#: The ``mixed_precision`` of a model that does not set one: the native precision of its device
+DEFAULT_MIXED_PRECISION = "auto"
+
+
+def auto_mixed_precision(device: th.device | str) -> str | None:
+    """
+    What ``mixed_precision="auto"`` picks: ``"bf16"`` where ``device`` runs bfloat16 natively (``native_bf16``: a CPU
+    with AVX-512, AVX512-BF16 or AMX, an Ampere or later GPU), ``None`` (float32) elsewhere, where bf16 is emulated and
+    an update runs many times slower.
+
+    :param device: The device the model trains on
+    """
+    return "bf16" if native_bf16(device) else None
+
+
+def resolve_mixed_precision(setting: str | None, device: th.device | str) -> str | None:
+    """
+    :param setting: A model's ``mixed_precision``: ``"auto"``, ``"bf16"`` or ``None``
+    :param device: The device the model trains on
+    :return: The precision its policy runs in (``"bf16"`` or ``None``)
+    """
+    return auto_mixed_precision(device) if setting == "auto" else setting
+
+
+def _takes_mixed_precision(policy_class: type) -> bool:
+    """Whether the policy class (or one it passes its keyword arguments to) has a ``mixed_precision`` argument."""
+    return any("mixed_precision" in inspect.signature(cls.__init__).parameters for cls in policy_class.__mro__)
+
+
+@contextlib.contextmanager
+def mixed_precision_resolved(model: Any) -> Iterator[str | None]:
+    """
+    While the model's policy is built (``_setup_model``), its ``policy_kwargs["mixed_precision"]`` is the resolved
+    precision (``resolve_mixed_precision``, default ``"auto"``); afterwards it is the setting again, so that a saved
+    model re-resolves ``"auto"`` on the device it is loaded on. Prints the choice when ``"auto"`` made it and the model
+    is verbose.
+
+    :param model: An algorithm with ``policy_kwargs``, ``device`` and ``verbose``
+    :return: (as the context's value) the resolved precision
+    """
+    if "mixed_precision" not in model.policy_kwargs and not _takes_mixed_precision(model.policy_class):
+        yield None  # a policy of another library
+        return
+    setting = model.policy_kwargs.get("mixed_precision", DEFAULT_MIXED_PRECISION)
+    resolved = resolve_mixed_precision(setting, model.device)
+    if setting == "auto" and model.verbose >= 1:
+        print(f"mixed_precision='auto' on {th.device(model.device)}: {resolved or 'float32'}")
+    model.policy_kwargs = {**model.policy_kwargs, "mixed_precision": resolved}
+    try:
+        yield resolved
+    finally:
+        model.policy_kwargs = {**model.policy_kwargs, "mixed_precision": setting}
 
 
 #: The warning when ``mixed_precision="bf16"`` trains on a device that only emulates bfloat16

@@ -23,7 +23,7 @@ from stable_baselines3.sac.policies import Actor
 
 from sb3_simplified_q.common.async_learning import AsyncLearningMixin
 from sb3_simplified_q.common.offline import DemoSource, OfflinePhaseMixin, demo_paths
-from sb3_simplified_q.common.performance import warn_if_emulated_bf16
+from sb3_simplified_q.common.performance import mixed_precision_resolved, warn_if_emulated_bf16
 from sb3_simplified_q.common.regularizers import (
     CQL_MODES,
     NTK_MODES,
@@ -152,7 +152,9 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
     :param use_sde_at_warmup: Whether to use gSDE instead of uniform sampling during the warm up phase
     :param stats_window_size: Window size for the rollout logging
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
-    :param policy_kwargs: additional arguments to be passed to the policy on creation
+    :param policy_kwargs: additional arguments to be passed to the policy on creation; its ``mixed_precision``
+        defaults to ``"auto"``: bfloat16 where the device runs it natively (AVX-512, AVX512-BF16 or AMX CPUs, Ampere
+        and later GPUs), float32 elsewhere (``common.performance.auto_mixed_precision``), resolved again on ``load``
     :param verbose: Verbosity level: 0 for no output, 1 for info messages, 2 for debug messages
     :param seed: Seed for the pseudo random generators
     :param device: Device (cpu, cuda, ...) on which the code should be run; ``"auto"`` uses the GPU if possible
@@ -361,7 +363,8 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
             self.replay_buffer_kwargs = {"n_steps": self.n_steps, "gamma": self.gamma, **self.replay_buffer_kwargs}
         n_steps, self.n_steps = self.n_steps, 1  # our buffers take n_steps themselves: silence SB3's warning
         try:
-            super()._setup_model()
+            with mixed_precision_resolved(self):
+                super()._setup_model()
         finally:
             self.n_steps = n_steps
         warn_if_emulated_bf16(self.policy, self.device)
