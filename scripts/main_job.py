@@ -49,7 +49,7 @@ from sb3_simplified_q.common.callbacks import (
     read_episode_log,
     resume_from,
 )
-from sb3_simplified_q.common.diagnostics import sample_state_actions
+from sb3_simplified_q.common.diagnostics import policy_diagnostics, sample_state_actions
 from sb3_simplified_q.common.extractors import image_policy_kwargs
 from sb3_simplified_q.common.performance import keep_freed_memory
 from sb3_simplified_q.common.plotting import (
@@ -115,15 +115,21 @@ MODE_PHASES: dict[str, tuple[int, int]] = {"state": (5000, 200), "image": (5000,
 ASYNC_HYPERPARAMS: dict[str, Any] = {"async_learning": True, "async_utd": 1.0, "async_max_lag": 60}
 
 
-def hyperparameters(obs_mode: str, async_learning: bool = False, encoder: str = DEFAULT_ENCODER) -> dict[str, Any]:
+def hyperparameters(
+    obs_mode: str, async_learning: bool = False, encoder: str = DEFAULT_ENCODER, overrides: dict[str, Any] | None = None
+) -> dict[str, Any]:
     """
     The algorithm's keyword arguments of an observation mode (serial, or asynchronous acting and learning).
 
     :param obs_mode: ``"state"`` or ``"image"``
     :param async_learning: Whether acting and learning run at the same time
     :param encoder: The image mode's frozen encoder (a checkpoint, or ``"shipped:<name>"``)
+    :param overrides: Settings over those (``--kwargs``; not ``policy_kwargs``)
     """
+    if overrides and "policy_kwargs" in overrides:
+        raise ValueError("--kwargs sets the algorithm's settings; the networks are the mode's (policy_kwargs is not taken)")
     kwargs = {**CPU_HYPERPARAMS, **MODE_HYPERPARAMS[obs_mode], **(ASYNC_HYPERPARAMS if async_learning else {})}
+    kwargs.update(overrides or {})
     if obs_mode == "image":  # the study's MLP widths on the frozen encoder's latent
         arch = CPU_HYPERPARAMS["policy_kwargs"]["net_arch"]
         image = image_policy_kwargs("frozen", encoder, actor_arch=tuple(arch["pi"]), critic_arch=tuple(arch["qf"]))
@@ -160,6 +166,17 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "--async-learning", action="store_true", help="Act and learn at the same time (docs/async.md; offline stays serial)"
     )
+    parser.add_argument(
+        "--kwargs",
+        default="{}",
+        help='JSON of algorithm settings over the mode\'s (e.g. \'{"cql_mode": "margin", "actor_bc_scale": "grad"}\')',
+    )
+    parser.add_argument(
+        "--records",
+        default=None,
+        help="Also append each held-out evaluation to this JSONL file, as scripts/study.py does (study_report.py reads it)",
+    )
+    parser.add_argument("--name", default=None, help="The run's name in --records (default main-<obs mode>)")
     parser.add_argument("--resume", action="store_true", help="Continue from the newest checkpoint in --out")
     parser.add_argument("--threads", type=int, default=1, help="PyTorch threads (1 is fastest on a shared machine)")
     parser.add_argument("--no-progress", action="store_true", help="Hide the progress bar")
@@ -200,12 +217,15 @@ def train(args: argparse.Namespace, out: str) -> tuple[SimplifiedQ, dict[str, fl
             demos=os.path.abspath(args.demos) if source_format(args.demos)[0] == "hdf5" else args.demos,  # any folder
             offline_gradient_steps=args.offline_steps,
             seed=args.seed,
-            **hyperparameters(args.obs_mode, args.async_learning, args.encoder),
+            **hyperparameters(args.obs_mode, args.async_learning, args.encoder, json.loads(args.kwargs)),
         )
     model.set_logger(configure(out, ["csv"]))
     env_id, env_kwargs = ENVS[args.obs_mode]
     eval_env = gym.make(env_id, **env_kwargs)
-    held_out = HeldOutEvalCallback(eval_env, args.eval_every, args.eval_episodes, EVAL_SEED, max_episodes=args.episodes)
+    on_eval = None if args.records is None else record_evaluation(args, model, time.time())
+    held_out = HeldOutEvalCallback(
+        eval_env, args.eval_every, args.eval_episodes, EVAL_SEED, max_episodes=args.episodes, on_eval=on_eval
+    )
     callbacks = [
         held_out,
         EpisodeLogCallback(os.path.join(out, "episodes.csv")),
@@ -247,6 +267,47 @@ def train(args: argparse.Namespace, out: str) -> tuple[SimplifiedQ, dict[str, fl
     return model, times, held_out.history
 
 
+def record_evaluation(args: argparse.Namespace, model: SimplifiedQ, start: float) -> Any:
+    """
+    :return: The ``on_eval`` of the held-out evaluations that appends each to ``--records`` in the records' format of
+        ``scripts/study.py`` (with the diagnostics on 1000 demo state-action pairs)
+    """
+
+    def on_eval(result: dict[str, Any]) -> None:
+        observations, actions = sample_state_actions(model.replay_buffer, n=1000, seed=0, offline=True)
+        diag = policy_diagnostics(model, observations, actions)
+        record = {
+            "name": args.name or f"main-{args.obs_mode}",
+            "algo": "simplified_q",
+            "env": args.env_id,
+            "seed": args.seed,
+            "phase": "offline" if result["episodes"] == 0 else "online",
+            "offline_steps": int(model._offline_steps_done),
+            "attempts": result["episodes"],
+            "eval_episodes": result["n_episodes"],
+            "success": result["success_rate"],
+            "p_stop": result["p_stop_rate"],
+            "mean_return": result["mean_return"],
+            "train_success": result["train_success_rate"],
+            "train_p_stop": result["train_p_stop_rate"],
+            **{key: value.tolist() if hasattr(value, "tolist") else value for key, value in diag.items()},
+            "wall_s": round(time.time() - start, 1),
+            "obs_mode": args.obs_mode,
+            "encoder": args.encoder if args.obs_mode == "image" else None,
+            "mixed_precision": model.policy.mixed_precision or "float32",
+        }
+        os.makedirs(os.path.dirname(os.path.abspath(args.records)), exist_ok=True)
+        with open(args.records, "a") as file:
+            file.write(json.dumps(record) + "\n")
+        print(
+            f"[main] {record['name']} seed={args.seed} attempts={record['attempts']} success={record['success']:.2f} "
+            f"p_stop={record['p_stop']:.2f} wall={record['wall_s']}s",
+            flush=True,
+        )
+
+    return on_eval
+
+
 def figures(model: SimplifiedQ, out: str, evaluations: list[dict[str, Any]]) -> list[str]:
     """
     The learning curves (training attempts per block of 10, and the held-out evaluations from the offline phase on)
@@ -280,7 +341,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ensure_demos(args.demos, env_id, env_kwargs, n=args.n_demos, seed=0)
     demo_s = time.time() - demo_start
 
-    algo_kwargs = hyperparameters(args.obs_mode, args.async_learning, args.encoder)
+    algo_kwargs = hyperparameters(args.obs_mode, args.async_learning, args.encoder, json.loads(args.kwargs))
     config = {"env_id": env_id, "env_kwargs": env_kwargs, "algo": "simplified_q", **vars(args), **algo_kwargs}
     config["policy_kwargs"] = {key: getattr(value, "__name__", value) for key, value in algo_kwargs["policy_kwargs"].items()}
     config["replay_buffer_class"] = getattr(algo_kwargs.get("replay_buffer_class"), "__name__", None)

@@ -231,10 +231,30 @@ def test_main_job_image_mode_runs_the_frozen_encoder_on_cached_latents(tmp_path)
     out = tmp_path / "main"
     argv = ["--out", str(out), "--demos", str(tmp_path / "image_2.hdf5"), "--n-demos", "2", "--offline-steps", "4"]
     argv += ["--eval-episodes", "1", "--no-progress", "--threads", "1", "--eval-every", "0", "--episodes", "1"]
-    summary = main_job.main([*argv, "--diag-freq", "20", "--encoder", str(encoder)])
+    records = tmp_path / "records.jsonl"
+    summary = main_job.main(
+        [
+            *argv,
+            "--diag-freq",
+            "20",
+            "--encoder",
+            str(encoder),
+            "--records",
+            str(records),
+            "--kwargs",
+            '{"cql_mode": "margin"}',
+        ]
+    )
+    rows = [json.loads(line) for line in records.read_text().splitlines()]
+    assert [(row["name"], row["phase"], row["attempts"]) for row in rows] == [
+        ("main-image", "offline", 0),
+        ("main-image", "online", 1),
+    ]
+    assert rows[-1]["success"] == summary["success_rate"] and rows[-1]["mixed_precision"] == "float32"
     config = json.loads((out / "config.json").read_text())
     assert summary["env_id"] == config["env_id"] == "VacuumGrasp-v0" and summary["obs_mode"] == "image"
     assert config["online_learning_rate"] == 5e-5 and config["replay_buffer_class"] == "LatentCacheReplayBuffer"
+    assert config["cql_mode"] == "margin" and SimplifiedQ.load(out / "model.zip").cql_mode == "margin"
     assert config["mixed_precision"] == summary["mixed_precision"] == {"setting": "auto", "used": "float32"}
     model = SimplifiedQ.load(out / "model.zip")
     assert model.policy.actor.features_extractor.encoder_mode == "frozen"
