@@ -212,6 +212,24 @@ def test_main_job_and_resume(tmp_path, minari_store):
     assert summary["online_episodes"] == 1 and [e["episodes"] for e in summary["evaluations"]] == [0, 1]
     assert summary["wall_time_s"] > 0
 
+    # zero-shot: the state policy cannot read three items' state (skipped), it runs on another colour
+    zero_shot = load_script("zero_shot").main(
+        [
+            "--runs",
+            str(out),
+            "--name",
+            "st",
+            "--n",
+            "1",
+            "--out",
+            str(tmp_path / "zs.jsonl"),
+            "--variants",
+            "n_items=3",
+            "item_color=blue",
+        ]
+    )
+    assert [record["name"] for record in zero_shot] == ["st@item_color=blue"]
+
     resumed = main_job.main([*argv, "--episodes", "2", "--resume"])
     assert resumed["offline_gradient_steps"] == 4  # not run again
     assert resumed["online_episodes"] == 2 and resumed["gradient_steps"] > summary["gradient_steps"]
@@ -260,6 +278,15 @@ def test_main_job_image_mode_runs_the_frozen_encoder_on_cached_latents(tmp_path)
     assert model.policy.actor.features_extractor.encoder_mode == "frozen"
     assert isinstance(model.replay_buffer, LatentCacheReplayBuffer) or model.replay_buffer is None
     assert summary["online_episodes"] == 1 and summary["offline_gradient_steps"] == 4
+    # zero-shot: the image policy runs on every variant (its observations keep their shapes), records for study_report
+    zero_shot = tmp_path / "zero_shot.jsonl"
+    variants = ["train", "n_items=3", "item_type=can"]
+    records = load_script("zero_shot").main(
+        ["--runs", str(out), "--name", "img", "--n", "1", "--out", str(zero_shot), "--variants", *variants]
+    )
+    assert [record["name"] for record in records] == ["img@train", "img@n_items=3", "img@item_type=can"]
+    assert records[1]["env_kwargs"] == {"obs_mode": "image", "n_items": 3} and records[1]["phase"] == "zero-shot"
+    assert len(zero_shot.read_text().splitlines()) == 3
 
 
 def test_main_job_async_learning(tmp_path):
