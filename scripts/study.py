@@ -38,6 +38,7 @@ EVAL_SEED = 1_000_000
 #: The CPU-scale base configuration of the study (state mode); ``--kwargs`` overrides any entry
 BASE_KWARGS: dict[str, Any] = {
     "learning_rate": 3e-4,
+    "online_learning_rate": 3e-4,  # (the class's "auto" with demos is 5e-5)
     "batch_size": 256,
     "buffer_size": 100_000,
     "train_freq": (1, "episode"),

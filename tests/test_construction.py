@@ -62,8 +62,11 @@ def test_defaults_are_the_documented_ones():
     assert (demo.cql_alpha, demo.ntk_coef, demo.n_steps, demo.cql_mode) == (1.0, 0.2, 3, "margin")
     assert (demo.actor_bc_coef, demo.ent_coef, demo.log_ent_coef, demo.ent_coef_optimizer) == (1.0, 0.01, None, None)
     assert demo.ent_coef_tensor.item() == pytest.approx(0.01) and demo.critic_target is None
+    # ... and the paper's online learning rate of its frozen-encoder agent, 5e-5 (the offline phase keeps 3e-4)
+    assert demo.online_learning_rate == 5e-5 and demo.online_lr_schedule(1.0) == 5e-5 and demo.lr_schedule(1.0) == 3e-4
     assert (model.demo_paths, model._demo_dataset, model.demo_filter_key, model.demo_key_map) == (None, None, None, None)
     assert (model.offline_gradient_steps, model._offline_steps_done, model.online_learning_rate) == (0, 0, None)
+    assert model.online_learning_rate_setting == "auto" and model.online_lr_schedule(1.0) == 3e-4
     assert (model.async_learning, model.async_utd, model.async_max_lag, model.async_publish_interval) == (False, 1.0, None, 60)
     assert (model.use_sde, model.sde_sample_freq, model.use_sde_at_warmup) == (False, -1, False)
     assert (model._stats_window_size, model.tensorboard_log, model.verbose, model.seed) == (100, None, 0, None)
@@ -202,6 +205,10 @@ def test_policy_kwargs_cannot_set_use_target_network():
         (dict(cql_alpha="on"), "cql_alpha must be a non-negative number or 'auto', got 'on'"),
         (dict(ntk_coef="autox"), "ntk_coef must be a non-negative number or 'auto', got 'autox'"),
         (dict(offline_gradient_steps=-1), "offline_gradient_steps must be non-negative, got -1"),
+        (
+            dict(online_learning_rate="paper"),
+            "online_learning_rate must be a number, a schedule, None or 'auto', got 'paper'",
+        ),
         (dict(use_target_network="yes"), "use_target_network must be a bool or 'auto', got 'yes'"),
         (
             dict(async_learning=True, use_sde=True),
@@ -242,6 +249,11 @@ def test_resolve_auto_and_checks_by_hand():
     auto = ("auto",) * 6
     assert resolve(*auto, has_demos=True) == (1.0, 0.2, 3, "margin", 1.0, 0.01)
     assert resolve(*auto, has_demos=False) == (0.0, 0.0, 1, "margin", 0.0, "auto")
+    # the online learning rate: 5e-5 with demos, learning_rate (None) without; a number or a schedule is kept
+    schedule = lambda progress: 1e-4 * progress  # noqa: E731
+    for given, with_demos, without in (("auto", 5e-5, None), (1e-3, 1e-3, 1e-3), (schedule, schedule, schedule)):
+        assert sq_module._resolve_auto({"online_learning_rate": given}, has_demos=True) == {"online_learning_rate": with_demos}
+        assert sq_module._resolve_auto({"online_learning_rate": given}, has_demos=False) == {"online_learning_rate": without}
     values = resolve(2, 0.5, 4, "weighted", 1, "auto_0.1", has_demos=True)
     assert values == (2.0, 0.5, 4, "weighted", 1.0, "auto_0.1")
     assert [type(v) for v in values] == [float, float, int, str, float, str]
@@ -307,8 +319,10 @@ def test_auto_resolution_reports_and_drops_the_target(capsys):
     model.replay_buffer.add_demos(chain_demos(env))
     model.learn_offline(1)
     out = capsys.readouterr().out
-    line = "SimplifiedQ: cql_alpha=1.0, ntk_coef=0.2, n_steps=3, cql_mode=margin, actor_bc_coef=1.0, ent_coef=0.01\n"
-    assert line in out
+    line = "SimplifiedQ: cql_alpha=1.0, ntk_coef=0.2, n_steps=3, cql_mode=margin, actor_bc_coef=1.0, ent_coef=0.01, "
+    assert line + "online_learning_rate=5e-05\n" in out
+    # the online phase's schedule follows the resolved rate (it was made when the model was set up, without demos)
+    assert model.online_lr_schedule(1.0) == 5e-5
     # the learned entropy coefficient of "auto" is dropped for the fixed one of demonstrations
     assert model.ent_coef == 0.01 and model.log_ent_coef is None and model.ent_coef_optimizer is None
     assert "SimplifiedQ: use_target_network=False (demonstrations)\n" in out

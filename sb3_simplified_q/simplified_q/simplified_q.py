@@ -138,7 +138,10 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
     :param demo_filter_key: Filter key of the HDF5 ``mask`` group to load (e.g. ``"train"``)
     :param demo_key_map: Renames dataset observation keys to the env's keys (``{"dataset_key": "env_key"}``)
     :param offline_gradient_steps: Gradient steps of the offline phase that the first ``learn()`` runs first
-    :param online_learning_rate: Learning rate of the online phase (default: ``learning_rate``)
+    :param online_learning_rate: Learning rate of the online phase: a number, a schedule, ``None`` (``learning_rate``)
+        or ``"auto"`` (default): 5e-5 with demonstrations (the paper's online rate for its frozen-encoder agent; it keeps
+        the held-out success of the offline checkpoint where 3e-4 loses it, ``docs/robomimic.md``, ``docs/results.md``),
+        ``learning_rate`` without
     :param async_learning: Act and learn at the same time (the paper's future work): ``learn()`` steps the env in the
         calling thread with the newest published actor weights while a learner thread trains from the replay buffer
         (see ``sb3_simplified_q.common.async_learning``); the offline phase stays serial
@@ -210,7 +213,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         demo_filter_key: str | None = None,
         demo_key_map: dict[str, str] | None = None,
         offline_gradient_steps: int = 0,
-        online_learning_rate: float | Schedule | None = None,
+        online_learning_rate: float | Schedule | str | None = "auto",
         async_learning: bool = False,
         async_utd: float = 1.0,
         async_max_lag: int | None = None,
@@ -227,6 +230,10 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         _init_setup_model: bool = True,
     ):
         _check_auto(cql_alpha=cql_alpha, ntk_coef=ntk_coef, actor_bc_coef=actor_bc_coef)
+        if isinstance(online_learning_rate, str) and online_learning_rate != "auto":
+            raise ValueError(
+                f"online_learning_rate must be a number, a schedule, None or 'auto', got {online_learning_rate!r}"
+            )
         _check_coefficients(dr3_coef=dr3_coef, tau=tau)
         if n_steps != "auto" and (isinstance(n_steps, str) or n_steps < 1):
             raise ValueError(f"n_steps must be 'auto' or at least 1, got {n_steps!r}")
@@ -296,6 +303,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
             "cql_mode": cql_mode,
             "actor_bc_coef": actor_bc_coef,
             "ent_coef": ent_coef,
+            "online_learning_rate": online_learning_rate,
         }
         for name, value in given.items():
             setattr(self, f"{name}_setting", value if _init_setup_model else None)
@@ -321,7 +329,6 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         self.demo_filter_key = demo_filter_key
         self.demo_key_map = demo_key_map
         self.offline_gradient_steps = offline_gradient_steps
-        self.online_learning_rate = online_learning_rate
         self.async_learning = async_learning
         self.async_utd = float(async_utd)
         self.async_max_lag = async_max_lag
@@ -426,6 +433,8 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
                 print(f"{type(self).__name__}: " + ", ".join(f"{name}={value}" for name, value in resolved.items()))
             for name, value in resolved.items():
                 setattr(self, name, value)
+            if self.online_learning_rate is not current["online_learning_rate"] and hasattr(self, "online_lr_schedule"):
+                self._setup_online_lr_schedule()
             if self.ent_coef != current["ent_coef"]:  # "auto" with demos: fixed, its optimiser dropped
                 self.log_ent_coef = self.ent_coef_optimizer = None
                 self.ent_coef_tensor = th.tensor(float(self.ent_coef), device=self.device)
@@ -486,6 +495,9 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
     def _setup_lr_schedule(self) -> None:
         super()._setup_lr_schedule()
         self.offline_lr_schedule = self.lr_schedule
+        self._setup_online_lr_schedule()
+
+    def _setup_online_lr_schedule(self) -> None:
         online = self.online_learning_rate if self.online_learning_rate is not None else self.learning_rate
         self.online_lr_schedule = FloatSchedule(online)
 
@@ -819,6 +831,7 @@ AUTO_WITH_DEMOS: dict[str, Any] = {
     "cql_mode": "margin",
     "actor_bc_coef": 1.0,
     "ent_coef": 0.01,
+    "online_learning_rate": 5e-5,
 }
 #: ... and without: online RL from scratch as SAC does it (with its target critic: no CQL penalty, no NTK term, 1-step
 #: returns, no BC term, the entropy coefficient learned from 1.0)
@@ -829,6 +842,7 @@ AUTO_WITHOUT_DEMOS: dict[str, Any] = {
     "cql_mode": "margin",
     "actor_bc_coef": 0.0,
     "ent_coef": "auto",
+    "online_learning_rate": None,
 }
 #: How each setting's value is read (``ent_coef`` stays a string such as ``"auto_0.1"`` or becomes a number)
 _AUTO_TYPES: dict[str, Callable[[Any], Any]] = {
@@ -838,6 +852,7 @@ _AUTO_TYPES: dict[str, Callable[[Any], Any]] = {
     "cql_mode": str,
     "actor_bc_coef": float,
     "ent_coef": lambda value: value if isinstance(value, str) else float(value),
+    "online_learning_rate": lambda value: value,  # a number, a schedule or None (learning_rate)
 }
 
 
