@@ -21,6 +21,7 @@ def make_model(seed: int, env: ChainEnv | None = None, **kwargs) -> SimplifiedQ:
     env = ChainEnv(N_STATES, HORIZON) if env is None else env
     args = dict(
         learning_rate=1e-3,
+        online_learning_rate=None,  # learning_rate in both phases (the thresholds were measured so)
         batch_size=64,
         gamma=0.99,
         n_steps=1,
