@@ -49,7 +49,7 @@ from sb3_simplified_q.common.callbacks import (
     read_episode_log,
     resume_from,
 )
-from sb3_simplified_q.common.diagnostics import policy_diagnostics, sample_state_actions
+from sb3_simplified_q.common.diagnostics import sample_state_actions
 from sb3_simplified_q.common.extractors import image_policy_kwargs
 from sb3_simplified_q.common.performance import keep_freed_memory
 from sb3_simplified_q.common.plotting import (
@@ -58,6 +58,7 @@ from sb3_simplified_q.common.plotting import (
     plot_evaluations,
     plot_training_diagnostics,
 )
+from sb3_simplified_q.common.results import append_record, evaluation_record
 from sb3_simplified_q.data.datasets import RecordEpisodes, write_robomimic_hdf5
 from sb3_simplified_q.data.latent_cache import LatentCacheReplayBuffer
 from sb3_simplified_q.data.sources import source_format
@@ -274,31 +275,21 @@ def record_evaluation(args: argparse.Namespace, model: SimplifiedQ, start: float
     """
 
     def on_eval(result: dict[str, Any]) -> None:
-        observations, actions = sample_state_actions(model.replay_buffer, n=1000, seed=0, offline=True)
-        diag = policy_diagnostics(model, observations, actions)
-        record = {
-            "name": args.name or f"main-{args.obs_mode}",
-            "algo": "simplified_q",
-            "env": args.env_id,
-            "seed": args.seed,
-            "phase": "offline" if result["episodes"] == 0 else "online",
-            "offline_steps": int(model._offline_steps_done),
-            "attempts": result["episodes"],
-            "eval_episodes": result["n_episodes"],
-            "success": result["success_rate"],
-            "p_stop": result["p_stop_rate"],
-            "mean_return": result["mean_return"],
-            "train_success": result["train_success_rate"],
-            "train_p_stop": result["train_p_stop_rate"],
-            **{key: value.tolist() if hasattr(value, "tolist") else value for key, value in diag.items()},
-            "wall_s": round(time.time() - start, 1),
-            "obs_mode": args.obs_mode,
-            "encoder": args.encoder if args.obs_mode == "image" else None,
-            "mixed_precision": model.policy.mixed_precision or "float32",
-        }
-        os.makedirs(os.path.dirname(os.path.abspath(args.records)), exist_ok=True)
-        with open(args.records, "a") as file:
-            file.write(json.dumps(record) + "\n")
+        record = evaluation_record(
+            args.name or f"main-{args.obs_mode}",
+            "simplified_q",
+            args.env_id,
+            args.seed,
+            "offline" if result["episodes"] == 0 else "online",
+            model._offline_steps_done,
+            result,
+            model,
+            wall_s=round(time.time() - start, 1),
+            obs_mode=args.obs_mode,
+            encoder=args.encoder if args.obs_mode == "image" else None,
+            mixed_precision=model.policy.mixed_precision or "float32",
+        )
+        append_record(args.records, record)
         print(
             f"[main] {record['name']} seed={args.seed} attempts={record['attempts']} success={record['success']:.2f} "
             f"p_stop={record['p_stop']:.2f} wall={record['wall_s']}s",

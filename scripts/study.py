@@ -28,9 +28,9 @@ from torch import nn
 import sb3_simplified_q.envs  # noqa: F401 - registers the envs
 from sb3_simplified_q import ALGOS
 from sb3_simplified_q.common.callbacks import AtomicCheckpointCallback, HeldOutEvalCallback, list_checkpoints, resume_from
-from sb3_simplified_q.common.diagnostics import policy_diagnostics, sample_state_actions
 from sb3_simplified_q.common.extractors import image_policy_kwargs
 from sb3_simplified_q.common.performance import keep_freed_memory
+from sb3_simplified_q.common.results import append_record, evaluation_record
 from sb3_simplified_q.data.latent_cache import LatentCacheReplayBuffer
 from sb3_simplified_q.envs import ensure_demos
 
@@ -150,9 +150,7 @@ def main(argv: list[str] | None = None) -> None:
     th.set_num_threads(args.threads)
     keep_freed_memory()
     env_kwargs = json.loads(args.env_kwargs)
-    demos = ensure_demos(
-        args.demos or f"demos/{args.env}_50.hdf5", args.env, env_kwargs, n=50, seed=args.demo_seed, verbose=0
-    )
+    demos = ensure_demos(args.demos or f"demos/{args.env}_50.hdf5", args.env, env_kwargs, n=50, seed=args.demo_seed, verbose=0)
     env = gym.make(args.env, **env_kwargs)
     env.reset(seed=args.seed)
     eval_env = gym.make(args.env, **env_kwargs)
@@ -167,30 +165,19 @@ def main(argv: list[str] | None = None) -> None:
     start = time.time()
 
     def record_eval(phase: str, offline_steps: int, result: dict[str, Any]) -> None:
-        diag = {}
-        if model.replay_buffer.demo_size() > 0:
-            observations, actions = sample_state_actions(model.replay_buffer, n=1000, seed=0, offline=True)
-            diag = policy_diagnostics(model, observations, actions)
-        record = {
-            "name": args.name,
-            "algo": args.algo,
-            "env": args.env,
-            "seed": args.seed,
-            "phase": phase,
-            "offline_steps": offline_steps,
-            "attempts": result["episodes"],
-            "eval_episodes": args.eval_episodes,
-            "success": result["success_rate"],
-            "p_stop": result["p_stop_rate"],
-            "mean_return": result["mean_return"],
-            "train_success": result["train_success_rate"],
-            "train_p_stop": result["train_p_stop_rate"],
-            **{key: value.tolist() if hasattr(value, "tolist") else value for key, value in diag.items()},
-            "wall_s": round(time.time() - start, 1),
-            "kwargs": args.kwargs,
-        }
-        with open(args.out, "a") as file:
-            file.write(json.dumps(record) + "\n")
+        record = evaluation_record(
+            args.name,
+            args.algo,
+            args.env,
+            args.seed,
+            phase,
+            offline_steps,
+            result,
+            model,
+            wall_s=round(time.time() - start, 1),
+            kwargs=args.kwargs,
+        )
+        append_record(args.out, record)
         extra = "" if record["train_success"] is None else f" train_success={record['train_success']:.2f}"
         print(
             f"[study] {args.name} seed={args.seed} {phase} offline={offline_steps} attempts={record['attempts']} "

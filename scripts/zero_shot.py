@@ -34,6 +34,7 @@ import sb3_simplified_q.envs  # noqa: F401  (registers the envs)
 from sb3_simplified_q import ALGOS
 from sb3_simplified_q.common.evaluation import evaluate_policy_success
 from sb3_simplified_q.common.extractors import channel_first_shape
+from sb3_simplified_q.common.results import append_record, evaluation_record
 
 #: Variant name -> env keyword arguments over the run's (the training distribution is "train")
 VARIANTS: dict[str, dict[str, Any]] = {
@@ -104,28 +105,20 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
             if "skipped" in result:
                 print(f"[zero-shot] {args.name} seed={summary['seed']} {result['variant']}: skipped ({result['skipped']})")
                 continue
-            record = {
-                "name": f"{args.name}@{result['variant']}",
-                "algo": summary["algo"],
-                "env": summary["env_id"],
-                "seed": summary["seed"],
-                "phase": "zero-shot",
-                "offline_steps": summary["offline_gradient_steps"],
-                "attempts": summary["online_episodes"],
-                "eval_episodes": args.n,
-                "success": result["success_rate"],
-                "p_stop": result["p_stop_rate"],
-                "mean_return": result["mean_return"],
-                "train_success": None,
-                "train_p_stop": None,
-                "env_kwargs": result["env_kwargs"],
-                "run": os.path.basename(os.path.normpath(run)),
-                "wall_s": round(time.time() - start, 1),
-            }
+            record = evaluation_record(
+                f"{args.name}@{result['variant']}",
+                summary["algo"],
+                summary["env_id"],
+                summary["seed"],
+                "zero-shot",
+                summary["offline_gradient_steps"],
+                {**result, "episodes": summary["online_episodes"]},
+                env_kwargs=result["env_kwargs"],
+                run=os.path.basename(os.path.normpath(run)),
+                wall_s=round(time.time() - start, 1),
+            )
             records.append(record)
-            os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-            with open(args.out, "a") as file:
-                file.write(json.dumps(record) + "\n")
+            append_record(args.out, record)
             print(
                 f"[zero-shot] {args.name} seed={record['seed']} {result['variant']}: success {record['success']:.2f} "
                 f"p_stop {record['p_stop']:.2f} over {args.n} attempts",

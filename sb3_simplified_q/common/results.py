@@ -158,3 +158,64 @@ def score_matrices(rows: list[dict[str, Any]], metric: str) -> tuple[dict[str, n
             raise ValueError(f"{algo} needs the same number of runs on every env, got {counts}")
         matrices[algo] = np.array([per_env[env] for env in envs]).T
     return matrices, envs
+
+
+def evaluation_record(
+    name: str,
+    algo: str,
+    env_id: str,
+    seed: int,
+    phase: str,
+    offline_steps: int,
+    result: dict[str, Any],
+    model: Any = None,
+    **extra: Any,
+) -> dict[str, Any]:
+    """
+    One held-out evaluation as a record of the studies' JSONL files (``scripts/study_report.py`` reads them): the run's
+    name, algorithm, env, seed, phase and budget, the rates, and the policy diagnostics on 1000 demo state-action pairs
+    of the model's demo store (``policy_diagnostics``) when a model with demos is given.
+
+    :param name: Name of the configuration
+    :param algo: Algorithm key (``ALGOS``)
+    :param env_id: Env id
+    :param seed: Seed of the run
+    :param phase: ``"offline"``, ``"online"`` or ``"zero-shot"``
+    :param offline_steps: Offline gradient steps done
+    :param result: ``episodes`` (online attempts done), ``n_episodes``, ``success_rate``, ``p_stop_rate``,
+        ``mean_return`` and optionally ``train_success_rate`` / ``train_p_stop_rate`` (``HeldOutEvalCallback``'s)
+    :param model: The model, for the diagnostics
+    :param extra: More entries (JSON-serialisable)
+    :return: The record
+    """
+    diag: dict[str, Any] = {}
+    buffer = getattr(model, "replay_buffer", None)
+    if buffer is not None and getattr(buffer, "demo_size", lambda: 0)() > 0:
+        from sb3_simplified_q.common.diagnostics import policy_diagnostics, sample_state_actions
+
+        observations, actions = sample_state_actions(buffer, n=1000, seed=0, offline=True)
+        diag = policy_diagnostics(model, observations, actions)
+    return {
+        "name": name,
+        "algo": algo,
+        "env": env_id,
+        "seed": seed,
+        "phase": phase,
+        "offline_steps": int(offline_steps),
+        "attempts": result.get("episodes", 0),
+        "eval_episodes": result["n_episodes"],
+        "success": result["success_rate"],
+        "p_stop": result["p_stop_rate"],
+        "mean_return": result["mean_return"],
+        "train_success": result.get("train_success_rate"),
+        "train_p_stop": result.get("train_p_stop_rate"),
+        **{key: value.tolist() if hasattr(value, "tolist") else value for key, value in diag.items()},
+        **extra,
+    }
+
+
+def append_record(path: str | os.PathLike, record: dict[str, Any]) -> None:
+    """Append one record to a JSONL file (its folder made when missing)."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "a") as file:
+        file.write(json.dumps(record) + "\n")
