@@ -13,8 +13,10 @@ whose latents are cached in the replay buffer, with the paper's online learning 
    ``progress.csv``, ``learning_curve.png``, the diagnostic figures and ``summary.json`` (success and P-stop
    rates, wall times).
 
-The settings are those of the learning study (``docs/results.md``); every one can be changed on the command line.
-``summary.json`` and ``config.json`` record the env id, its keyword arguments and the algorithm, so
+The algorithm's settings are the class's ``"auto"`` ones with demonstrations (``docs/robomimic.md``: the same on
+robomimic Lift and on this env) at the learning study's CPU widths (``docs/results.md``); ``--kwargs`` changes any of
+them. ``summary.json`` and ``config.json`` record the mode, the env id, its keyword arguments, the algorithm, the
+values the settings took and the precision that ran, so
 ``python scripts/evaluate.py --algo simplified_q --model <out>/model.zip --env <env id> --n 50`` re-evaluates it.
 """
 
@@ -63,6 +65,7 @@ from sb3_simplified_q.data.datasets import RecordEpisodes, write_robomimic_hdf5
 from sb3_simplified_q.data.latent_cache import LatentCacheReplayBuffer
 from sb3_simplified_q.data.sources import source_format
 from sb3_simplified_q.envs import ensure_demos
+from sb3_simplified_q.simplified_q.simplified_q import AUTO_WITH_DEMOS
 
 #: The online attempts of a run recorded with --record-episodes
 ONLINE_EPISODES = "online_episodes.hdf5"
@@ -78,22 +81,17 @@ ENVS: dict[str, tuple[str, dict[str, Any]]] = {
 }
 #: The image agent's encoder: the shipped HILP encoder (sb3_simplified_q/encoders/)
 DEFAULT_ENCODER = "shipped:hilp_vacuum_grasp"
-#: CPU-scale hyperparameters of Simplified Q shared by both modes (the paper's are in zoo_configs/simplified_q.yml)
+#: CPU-scale hyperparameters of Simplified Q shared by both modes (the paper's are in zoo_configs/simplified_q.yml).
+#: The rest are the class's "auto" settings with demonstrations (``AUTO_WITH_DEMOS``): CQL 1.0 in its margin form, NTK
+#: beta 0.2, 3-step returns, a BC term in the actor (1.0, scaled by the critic's action slope), a fixed entropy
+#: coefficient 0.01 and the online learning rate 5e-5 (docs/robomimic.md, docs/results.md); config.json records them
 CPU_HYPERPARAMS: dict[str, Any] = {
-    "learning_rate": 3e-4,
-    "online_learning_rate": 3e-4,  # the paper's online rate without a frozen encoder
+    "learning_rate": 3e-4,  # the offline phase's ("auto" online: 5e-5)
     "batch_size": 256,  # 128 demo + 128 online transitions online
     "buffer_size": 100_000,
     "train_freq": (1, "episode"),
     "gradient_steps": 60,  # the paper's 60 updates after every attempt
-    "n_steps": 3,
-    "ent_coef": 0.01,  # fixed: learned, it climbs from 0.01 to 1.5 in 200 attempts as the vacuum command saturates
     "gamma": 0.99,
-    "cql_alpha": 1.0,
-    "ntk_coef": 0.2,
-    "cql_mode": "weighted",
-    "actor_bc_coef": 0.4,  # not in the paper: without it the critic gives the actor no direction (docs/results.md)
-    "actor_bc_scale": "q",  # TD3+BC's normalisation by mean|Q|, as measured
     "stats_window_size": 10,
     "policy_kwargs": {
         "net_arch": {"pi": [64, 64], "qf": [256, 256]},
@@ -101,13 +99,8 @@ CPU_HYPERPARAMS: dict[str, Any] = {
         "critic_activation_fn": nn.ReLU,
     },
 }
-#: Per-mode changes: the image agent's frozen encoder and latent cache, and the paper's online learning rate for a
-#: frozen encoder ("a smaller learning rate 0.00005 for online RL with frozen image encoder as we found that using
-#: same learning rate is less stable", its appendix; measured here too, docs/results.md)
-MODE_HYPERPARAMS: dict[str, dict[str, Any]] = {
-    "state": {},
-    "image": {"online_learning_rate": 5e-5, "replay_buffer_class": LatentCacheReplayBuffer},
-}
+#: Per-mode changes: the image agent's frozen encoder and its latent cache
+MODE_HYPERPARAMS: dict[str, dict[str, Any]] = {"state": {}, "image": {"replay_buffer_class": LatentCacheReplayBuffer}}
 #: Per-mode defaults of the phases (offline gradient steps, online attempts)
 MODE_PHASES: dict[str, tuple[int, int]] = {"state": (5000, 200), "image": (5000, 200)}
 
@@ -343,6 +336,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     write_config()
     model, times, evaluations = train(args, out)
+    # the values the "auto" settings took (with demonstrations), and the BC term's scale
+    config.update({name: getattr(model, name) for name in AUTO_WITH_DEMOS}, actor_bc_scale=model.actor_bc_scale)
+    config["auto_settings"] = [name for name in AUTO_WITH_DEMOS if getattr(model, f"{name}_setting", None) == "auto"]
     # what mixed_precision="auto" picked on this machine (bf16 where the CPU runs it natively, else float32)
     precision = {"setting": model.policy_kwargs.get("mixed_precision"), "used": model.policy.mixed_precision or "float32"}
     config["mixed_precision"] = precision

@@ -60,7 +60,7 @@ RobomimicSquare-v0:
   demos: demos/RobomimicSquare-v0_50.hdf5
 
 cpu_scale:
-  # VacuumGrasp-v0 at CPU scale: the main job's defaults (scripts/main_job.py)
+  # VacuumGrasp-v0 at CPU scale, end to end (the main job's image mode uses the shipped frozen encoder instead)
   VacuumGrasp-v0: &vacuum_cpu
     n_timesteps: 2400             # 40 attempts
     offline_gradient_steps: 1200
@@ -69,18 +69,19 @@ cpu_scale:
     gradient_steps: 20
     ent_coef: auto_0.01           # SAC's initial 1.0 decays too slowly in a short run (exploration P-stops the arm)
     policy_kwargs: "dict(net_arch=dict(pi=[64, 64], qf=[256, 256]), activation_fn=nn.Tanh, critic_activation_fn=nn.ReLU)"
-  # the state mode: the main job's defaults and the learning study's settings (docs/results.md); the actor's BC
-  # term and the fixed entropy coefficient are not the paper's
+  # the state mode: the main job's state settings (scripts/main_job.py --obs-mode state): the class's "auto" settings
+  # with demos (the margin CQL form, the BC term 1.0 on the critic's slope, ent_coef 0.01, online lr 5e-5), which
+  # are not the paper's (docs/robomimic.md, docs/results.md)
   VacuumGraspState-v0:
     <<: *vacuum_cpu
     n_timesteps: 12000            # 200 attempts at most
     offline_gradient_steps: 5000
-    online_learning_rate: !!float 3e-4
+    online_learning_rate: auto
     batch_size: 256
     gradient_steps: 60
-    ent_coef: 0.01
-    actor_bc_coef: 0.4
-    actor_bc_scale: q
+    ent_coef: auto
+    cql_mode: auto
+    actor_bc_coef: auto
   RobomimicLift-v0: &robomimic_cpu
     <<: *vacuum_cpu
     n_timesteps: 4000

@@ -359,6 +359,10 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
     def _setup_model(self) -> None:
         from sb3_simplified_q.data.buffers import DemoReplayBuffer, DictDemoReplayBuffer
 
+        for name in AUTO_WITH_DEMOS:  # SB3's ``load(path, **kwargs)`` sets a setting's "auto" directly: resolve it
+            if isinstance(getattr(self, name, None), str) and getattr(self, name) == "auto":
+                setattr(self, f"{name}_setting", "auto")
+                setattr(self, name, _resolve_auto({name: "auto"}, has_demos=self.has_demos())[name])
         if self.replay_buffer_class is None:
             self.replay_buffer_class = (
                 DictDemoReplayBuffer if isinstance(self.observation_space, spaces.Dict) else DemoReplayBuffer
