@@ -35,15 +35,16 @@ from sb3_simplified_q import ALGOS
 from sb3_simplified_q.common.evaluation import evaluate_policy_success
 from sb3_simplified_q.common.extractors import channel_first_shape
 from sb3_simplified_q.common.results import append_record, evaluation_record
+from sb3_simplified_q.envs.vacuum_grasp import ITEM_COLORS, ITEM_TYPES, LIGHTING
 
-#: Variant name -> env keyword arguments over the run's (the training distribution is "train")
+#: Variant name -> env keyword arguments over the run's (the training distribution is "train"): every value of the
+#: env's variant arguments other than the training one (the orange bag, alone, in the default light)
 VARIANTS: dict[str, dict[str, Any]] = {
     "train": {},
-    "item_color=blue": {"item_color": "blue"},
-    "item_type=can": {"item_type": "can"},
-    "n_items=3": {"n_items": 3},
-    "lighting=dim": {"lighting": "dim"},
-    "lighting=bright": {"lighting": "bright"},
+    **{f"item_color={color}": {"item_color": color} for color in ITEM_COLORS if color != "orange"},
+    **{f"item_type={item}": {"item_type": item} for item in ITEM_TYPES if item != "bag"},
+    **{f"n_items={n}": {"n_items": n} for n in (2, 3)},
+    **{f"lighting={light}": {"lighting": light} for light in LIGHTING if light != "default"},
 }
 #: Attempt k of every variant is reset with EVAL_SEED + k: seeds neither training nor the main job's evaluations use
 EVAL_SEED = 2_000_000
