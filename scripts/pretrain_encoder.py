@@ -97,7 +97,11 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument(
         "--checkpoint-every", type=int, default=250, help="Steps between two saves of the training state (<out>.state)"
     )
-    parser.add_argument("--resume", action="store_true", help="Continue from <out>.state when it is there")
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="Continue from <out>.state when it is there (also a finished run, with a larger --steps)",
+    )
     parser.add_argument(
         "--snapshots", type=int, nargs="*", default=[], help="Steps at which to also save the encoder as <out stem>_<step>.pt"
     )
@@ -152,7 +156,7 @@ def main(argv: list[str] | None = None) -> dict:
             snapshot = f"{root}_{stop}{ext or '.pt'}"
             save_encoder(snapshot, trainer.encoder(), encoder_metadata(args, image_key, images_sha256, trainer, seconds))
             print(f"step {stop}: saved {snapshot}")
-        if stop < args.steps and args.checkpoint_every > 0:  # the training state, written atomically
+        if stop == args.steps or args.checkpoint_every > 0:  # the training state, written atomically (kept at the end)
             state = {"trainer": trainer.state_dict(), "settings": json.loads(json.dumps(settings))}
             state.update(images_sha256=images_sha256, seconds=seconds)
             tmp = f"{state_path}.tmp"
@@ -160,8 +164,6 @@ def main(argv: list[str] | None = None) -> dict:
             os.replace(tmp, state_path)
     metadata = encoder_metadata(args, image_key, images_sha256, trainer, seconds)
     save_encoder(args.out, trainer.encoder(), metadata)
-    if os.path.exists(state_path):
-        os.remove(state_path)
     if args.manifest:
         command = ["python", "scripts/pretrain_encoder.py", *(sys.argv[1:] if argv is None else argv)]
         demos = {"demos": [os.path.basename(str(path)) for path in args.demos], "demo_images_sha256": images_sha256}

@@ -394,10 +394,18 @@ def test_hilp_pretraining_resumes_where_it_stopped(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="other settings"):
         pretrain_main([*common[:4], "--batch-size", "4", *common[6:], "--out", str(out), "--resume"])
     metadata = pretrain_main([*common, "--out", str(out), "--resume"])
-    assert metadata["steps"] == 6 and not (tmp_path / "resumed.pt.state").exists()
+    assert metadata["steps"] == 6 and (tmp_path / "resumed.pt.state").exists()  # kept: a longer run can continue
     whole = load_encoder(tmp_path / "whole.pt").state_dict()
     resumed = load_encoder(out).state_dict()
     assert all(th.equal(whole[key], resumed[key]) for key in whole)
+
+    # a finished run continued to more steps is the run that went there at once
+    longer = [*common[:2], "--steps", "9", *common[4:]]
+    pretrain_main([*longer, "--out", str(tmp_path / "nine.pt")])
+    assert pretrain_main([*longer, "--out", str(out), "--resume"])["steps"] == 9
+    nine = load_encoder(tmp_path / "nine.pt").state_dict()
+    extended = load_encoder(out).state_dict()
+    assert all(th.equal(nine[key], extended[key]) for key in nine)
 
 
 def test_encoder_manifest_checks_checksum_and_configuration(tmp_path):
