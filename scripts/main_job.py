@@ -191,11 +191,17 @@ def make_env(obs_mode: str, seed: int | None = None) -> gym.Env:
     return env
 
 
-def train(args: argparse.Namespace, out: str) -> tuple[SimplifiedQ, dict[str, float], list[dict[str, Any]]]:
+def train(
+    args: argparse.Namespace, out: str, algo_kwargs: dict[str, Any]
+) -> tuple[SimplifiedQ, dict[str, float], list[dict[str, Any]]]:
     """
     Offline then online training; the model after the offline phase is saved as ``model_offline.zip``. Held-out
     evaluations run after the offline phase, every ``--eval-every`` online attempts and at the end (the last is the
     final result); a resumed run has those of its own process only.
+
+    :param args: The command line
+    :param out: The results folder
+    :param algo_kwargs: The algorithm's keyword arguments (``hyperparameters``)
     """
     checkpoints = os.path.join(out, "checkpoints")
     env = make_env(args.obs_mode, args.seed)
@@ -211,7 +217,7 @@ def train(args: argparse.Namespace, out: str) -> tuple[SimplifiedQ, dict[str, fl
             demos=os.path.abspath(args.demos) if source_format(args.demos)[0] == "hdf5" else args.demos,  # any folder
             offline_gradient_steps=args.offline_steps,
             seed=args.seed,
-            **hyperparameters(args.obs_mode, args.async_learning, args.encoder, json.loads(args.kwargs)),
+            **algo_kwargs,
         )
     model.set_logger(configure(out, ["csv"]))
     env_id, env_kwargs = ENVS[args.obs_mode]
@@ -335,7 +341,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             json.dump(config, file, indent=2, default=str)
 
     write_config()
-    model, times, evaluations = train(args, out)
+    model, times, evaluations = train(args, out, algo_kwargs)
     # the values the "auto" settings took (with demonstrations), and the BC term's scale
     config.update({name: getattr(model, name) for name in AUTO_WITH_DEMOS}, actor_bc_scale=model.actor_bc_scale)
     config["auto_settings"] = [name for name in AUTO_WITH_DEMOS if getattr(model, f"{name}_setting", None) == "auto"]

@@ -130,12 +130,13 @@ def main(argv: list[str] | None = None) -> dict:
         "seed": args.seed,
     }
     trainer = HilpTrainer(dataset, **settings, device=args.device)
+    stored_settings = json.loads(json.dumps(settings))  # as the state file holds them (tuples as lists)
     images_sha256 = hashlib.sha256(trainer.index.frames.tobytes()).hexdigest()
     state_path = args.out + ".state"
     seconds = 0.0
     if args.resume and os.path.exists(state_path):
         state = th.load(state_path, map_location=args.device, weights_only=False)
-        if state["settings"] != json.loads(json.dumps(settings)) or state["images_sha256"] != images_sha256:
+        if state["settings"] != stored_settings or state["images_sha256"] != images_sha256:
             raise ValueError(
                 f"{state_path}: its run had other settings or demo images ({state['settings']}), not {settings}: "
                 "pass the same arguments, or start again without --resume"
@@ -157,7 +158,7 @@ def main(argv: list[str] | None = None) -> dict:
             save_encoder(snapshot, trainer.encoder(), encoder_metadata(args, image_key, images_sha256, trainer, seconds))
             print(f"step {stop}: saved {snapshot}")
         if stop == args.steps or args.checkpoint_every > 0:  # the training state, written atomically (kept at the end)
-            state = {"trainer": trainer.state_dict(), "settings": json.loads(json.dumps(settings))}
+            state = {"trainer": trainer.state_dict(), "settings": stored_settings}
             state.update(images_sha256=images_sha256, seconds=seconds)
             tmp = f"{state_path}.tmp"
             th.save(state, tmp)

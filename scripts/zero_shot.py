@@ -58,16 +58,15 @@ def observation_shapes(space: spaces.Dict) -> dict[str, tuple[int, ...]]:
     }
 
 
-def evaluate_run(run: str, variants: list[str], n: int, seed: int) -> list[dict[str, Any]]:
+def evaluate_run(run: str, summary: dict[str, Any], variants: list[str], n: int, seed: int) -> list[dict[str, Any]]:
     """
     :param run: A main-job results folder
+    :param summary: Its ``summary.json``
     :param variants: Names of ``VARIANTS``
     :param n: Attempts per variant
     :param seed: Seed of the first attempt
     :return: One result per variant: ``variant``, ``success_rate``, ``p_stop_rate``, ... or ``skipped`` and its reason
     """
-    with open(os.path.join(run, "summary.json")) as file:
-        summary = json.load(file)
     model = ALGOS[summary["algo"]].load(os.path.join(run, "model.zip"), device="cpu")
     results = []
     for variant in variants:
@@ -102,7 +101,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         with open(os.path.join(run, "summary.json")) as file:
             summary = json.load(file)
         start = time.time()
-        for result in evaluate_run(run, args.variants, args.n, args.seed):
+        for result in evaluate_run(run, summary, args.variants, args.n, args.seed):
             if "skipped" in result:
                 print(f"[zero-shot] {args.name} seed={summary['seed']} {result['variant']}: skipped ({result['skipped']})")
                 continue

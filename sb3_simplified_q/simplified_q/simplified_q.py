@@ -360,7 +360,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         from sb3_simplified_q.data.buffers import DemoReplayBuffer, DictDemoReplayBuffer
 
         for name in AUTO_WITH_DEMOS:  # SB3's ``load(path, **kwargs)`` sets a setting's "auto" directly: resolve it
-            if isinstance(getattr(self, name, None), str) and getattr(self, name) == "auto":
+            if getattr(self, name, None) == "auto":
                 setattr(self, f"{name}_setting", "auto")
                 setattr(self, name, _resolve_auto({name: "auto"}, has_demos=self.has_demos())[name])
         if self.replay_buffer_class is None:
