@@ -5,6 +5,7 @@ gradient steps. Each run checkpoints after every evaluation (``--checkpoint``), 
 resumes the runs where they stopped and skips the finished ones (their last evaluation is in the records).
 
     python scripts/robomimic_study.py --tasks RobomimicLift-v0 RobomimicCan-v0 --steps 50000 --jobs 2
+    python scripts/robomimic_study.py --quality mh ...   # the scripted mixed-skill (MH) demos, runs named rm-*-mh-*
 
 ``--jobs`` runs at a time, one PyTorch thread each. The records go to ``docs/records/robomimic_study.jsonl``;
 ``python scripts/study_report.py docs/records/robomimic_study.jsonl`` prints the table, with each seed's best
@@ -45,23 +46,34 @@ def finished(records: str, name: str, env: str, seed: int, steps: int) -> bool:
     return False
 
 
+def run_name(config: str, args: argparse.Namespace) -> str:
+    """The records' name of a configuration: ``rm-<config>[-mh]-<steps / 1000>k``."""
+    return f"rm-{tag(config, args)}-{args.steps // 1000}k"
+
+
+def tag(config: str, args: argparse.Namespace) -> str:
+    """A configuration and, other than PH, the demos' quality: ``sq``, ``sq-mh``."""
+    return config if args.quality == "ph" else f"{config}-{args.quality}"
+
+
 def command(config: str, env: str, seed: int, args: argparse.Namespace) -> list[str]:
     algo, kwargs = CONFIGS[config]
     evals = [str(step) for step in range(args.eval_every, args.steps + 1, args.eval_every)]
     return [
         sys.executable,
         os.path.join(REPO_ROOT, "scripts", "study.py"),
-        "--name", f"rm-{config}-{args.steps // 1000}k",
+        "--name", run_name(config, args),
         "--algo", algo,
         "--env", env,
         "--seed", str(seed),
+        "--demo-quality", args.quality,
         "--offline-steps", str(args.steps),
         "--offline-evals", *evals,
         "--episodes", "0",
         "--eval-episodes", str(args.eval_episodes),
         "--kwargs", json.dumps(kwargs),
         "--out", args.records,
-        "--checkpoint", os.path.join(args.checkpoints, f"{config}-{env}-{seed}"),
+        "--checkpoint", os.path.join(args.checkpoints, f"{tag(config, args)}-{env}-{seed}"),
     ]  # fmt: skip
 
 
@@ -70,6 +82,7 @@ def main() -> None:
     parser.add_argument("--tasks", nargs="+", default=["RobomimicLift-v0", "RobomimicCan-v0"])
     parser.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--quality", default="ph", choices=["ph", "mh"], help="The scripted demonstrator: PH or MH")
     parser.add_argument("--steps", type=int, default=50_000)
     parser.add_argument("--eval-every", type=int, default=10_000)
     parser.add_argument("--eval-episodes", type=int, default=50)
@@ -84,14 +97,14 @@ def main() -> None:
         for env in args.tasks
         for config in args.configs
         for seed in args.seeds
-        if not finished(args.records, f"rm-{config}-{args.steps // 1000}k", env, seed, args.steps)
+        if not finished(args.records, run_name(config, args), env, seed, args.steps)
     ]
     print(f"[robomimic_study] {len(runs)} runs to do", flush=True)
     environ = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
     def run(task: tuple[str, str, int]) -> int:
         config, env, seed = task
-        log = os.path.join(args.logs, f"{config}-{env}-{seed}.log")
+        log = os.path.join(args.logs, f"{tag(config, args)}-{env}-{seed}.log")
         start = time.time()
         with open(log, "a") as file:
             code = subprocess.call(command(config, env, seed, args), stdout=file, stderr=subprocess.STDOUT, env=environ)

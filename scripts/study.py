@@ -89,7 +89,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--algo", default="simplified_q", choices=sorted(ALGOS))
     parser.add_argument("--env", default="VacuumGraspState-v0")
     parser.add_argument("--env-kwargs", default="{}", help="JSON keyword arguments of gym.make")
-    parser.add_argument("--demos", default=None, help="Demo file (default demos/<env>_50.hdf5, recorded when missing)")
+    parser.add_argument(
+        "--demos", default=None, help="Demo file (default demos/<env>_50.hdf5, or <env>_mh_50.hdf5, recorded when missing)"
+    )
+    parser.add_argument(
+        "--demo-quality",
+        default="ph",
+        choices=["ph", "mh"],
+        help="The scripted demonstrator that records a missing --demos file: proficient (ph) or mixed-skill (mh)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--offline-steps", type=int, default=5000)
     parser.add_argument("--offline-evals", type=int, nargs="*", default=None, help="Offline steps to evaluate at")
@@ -150,7 +158,10 @@ def main(argv: list[str] | None = None) -> None:
     th.set_num_threads(args.threads)
     keep_freed_memory()
     env_kwargs = json.loads(args.env_kwargs)
-    demos = ensure_demos(args.demos or f"demos/{args.env}_50.hdf5", args.env, env_kwargs, n=50, seed=args.demo_seed, verbose=0)
+    default_demos = f"demos/{args.env}_50.hdf5" if args.demo_quality == "ph" else f"demos/{args.env}_mh_50.hdf5"
+    demos = ensure_demos(
+        args.demos or default_demos, args.env, env_kwargs, n=50, seed=args.demo_seed, quality=args.demo_quality, verbose=0
+    )
     env = gym.make(args.env, **env_kwargs)
     env.reset(seed=args.seed)
     eval_env = gym.make(args.env, **env_kwargs)

@@ -323,12 +323,35 @@ def test_study_resumes_from_its_checkpoint_and_reports_best_and_last(tmp_path, s
     assert len(best) == 1 and best[0].startswith("[best] t VacuumGraspState-v0 seeds=[0] evaluations at [10, 20, 30]")
 
 
+def test_study_records_mh_demos_at_their_own_default_path(tmp_path, sweep_demos, monkeypatch):
+    """--demo-quality mh asks the MH demonstrator for demos/<env>_mh_50.hdf5, so PH and MH demos never mix."""
+    study = load_script("study")
+    asked = []
+
+    def fake_ensure_demos(path, env_id, env_kwargs, n, seed, quality, verbose):
+        asked.append((path, env_id, n, seed, quality))
+        return sweep_demos
+
+    monkeypatch.setattr(study, "ensure_demos", fake_ensure_demos)
+    common = ["--name", "t", "--episodes", "0", "--eval-episodes", "1", "--offline-steps", "2", "--offline-evals", "2"]
+    common += ["--kwargs", json.dumps({"batch_size": 8}), "--out", str(tmp_path / "records.jsonl")]
+    study.main([*common, "--demo-quality", "mh"])
+    study.main(common)
+    assert asked == [
+        ("demos/VacuumGraspState-v0_mh_50.hdf5", "VacuumGraspState-v0", 50, 0, "mh"),
+        ("demos/VacuumGraspState-v0_50.hdf5", "VacuumGraspState-v0", 50, 0, "ph"),
+    ]
+
+
 def test_robomimic_study_commands_and_finished_runs(tmp_path):
     driver = load_script("robomimic_study")
     records = tmp_path / "records.jsonl"
-    args = SimpleNamespace(steps=20_000, eval_every=10_000, eval_episodes=50, records=str(records), checkpoints="ck")
+    args = SimpleNamespace(
+        steps=20_000, eval_every=10_000, eval_episodes=50, records=str(records), checkpoints="ck", quality="ph"
+    )
     cmd = driver.command("sq", "RobomimicLift-v0", 2, args)
     assert cmd[cmd.index("--name") + 1] == "rm-sq-20k" and cmd[cmd.index("--algo") + 1] == "simplified_q"
+    assert cmd[cmd.index("--demo-quality") + 1] == "ph"
     assert cmd[cmd.index("--offline-evals") + 1 : cmd.index("--episodes")] == ["10000", "20000"]
     assert json.loads(cmd[cmd.index("--kwargs") + 1])["cql_mode"] == "margin"
     assert cmd[cmd.index("--checkpoint") + 1] == os.path.join("ck", "sq-RobomimicLift-v0-2")
@@ -338,3 +361,8 @@ def test_robomimic_study_commands_and_finished_runs(tmp_path):
     assert not driver.finished(str(records), "rm-sq-20k", "RobomimicLift-v0", 2, 20_000)  # stopped half-way
     records.write_text(records.read_text() + json.dumps({**record, "offline_steps": 20_000}) + "\n")
     assert driver.finished(str(records), "rm-sq-20k", "RobomimicLift-v0", 2, 20_000)
+    # the MH demos: their own names, checkpoints and demo quality, so PH records never count for them
+    mh = driver.command("sq", "RobomimicLift-v0", 2, SimpleNamespace(**{**vars(args), "quality": "mh"}))
+    assert mh[mh.index("--name") + 1] == "rm-sq-mh-20k" and mh[mh.index("--demo-quality") + 1] == "mh"
+    assert mh[mh.index("--checkpoint") + 1] == os.path.join("ck", "sq-mh-RobomimicLift-v0-2")
+    assert not driver.finished(str(records), "rm-sq-mh-20k", "RobomimicLift-v0", 2, 20_000)

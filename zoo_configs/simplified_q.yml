@@ -82,12 +82,19 @@ cpu_scale:
     ent_coef: auto
     cql_mode: auto
     actor_bc_coef: auto
+  # robomimic at CPU scale: the same "auto" settings with demos as the grasp's state mode (docs/robomimic.md: 69% ->
+  # 93% on Lift PH after 100 episodes), one update per env step of an episode of at most 400 steps
   RobomimicLift-v0: &robomimic_cpu
     <<: *vacuum_cpu
-    n_timesteps: 4000
-    offline_gradient_steps: 2000
+    n_timesteps: 40000            # 100 episodes at most
+    offline_gradient_steps: 5000
+    online_learning_rate: auto
     batch_size: 256
-    gradient_steps: 100
+    gradient_steps: -1
+    ent_coef: auto
+    cql_mode: auto
+    actor_bc_coef: auto
+    ntk_coef: auto
   RobomimicCan-v0:
     <<: *robomimic_cpu
   RobomimicSquare-v0:
