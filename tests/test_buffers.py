@@ -792,3 +792,76 @@ def test_size_counts_both_stores():
         ids = ids + 1
     assert buffer.online_size() == 3 and buffer.demo_size() > 0
     assert buffer.size() == buffer.demo_size() + 3
+
+
+def _fill_with_self_imitation(original_demo_ratio, seed: int = 21, demo_buffer_size: int | None = None):
+    """A buffer with 20 original demos, then online episodes of which about half succeed (and join the demo store)."""
+    rng = np.random.default_rng(seed)
+    np.random.seed(seed)
+    buffer = make_buffer(
+        True, 3000, original_demo_ratio=original_demo_ratio, demo_buffer_size=demo_buffer_size, n_steps=3, gamma=0.9
+    )
+    dataset, transitions = make_demo_dataset(rng, 20, True)
+    buffer.add_demos(dataset)
+    recorder = Recorder(buffer, 1, True, rng, success_prob=0.5)
+    for _ in range(1500):
+        recorder.step()
+    return buffer, {**transitions, **recorder.transitions}, len(dataset)
+
+
+@pytest.mark.parametrize("ratio", [0.0, 0.25, 0.5, 1.0])
+def test_original_demo_ratio_bounds_the_self_imitated_share(ratio):
+    buffer, transitions, n_original = _fill_with_self_imitation(ratio)
+    # the self-imitated episodes outnumber the original demos several times over
+    assert buffer.n_self_imitated > 0 and buffer.demo_size() - n_original > 3 * n_original
+    batch_size, n_batches = 200, 20
+    expected = batch_size * ratio
+    for _ in range(n_batches):
+        batch = buffer.sample(batch_size, offline=True)  # the demo store only
+        originals = int(batch.observations["vec"][:, 1].sum().item())  # vec[1] is 1 for the original demos
+        assert np.floor(expected) <= originals <= np.ceil(expected)
+        check_batch(batch, transitions, set(), 3, 0.9, True)  # the n-step returns stay those of each episode
+    # online batches: the demo half follows the same split
+    online = buffer.sample(400)
+    demo_part = online.observations["vec"][: buffer.last_demo_count, 1].numpy()
+    assert abs(demo_part.mean() - ratio) <= 1.0 / buffer.last_demo_count + 1e-9
+
+
+def test_without_original_demo_ratio_the_demo_store_is_sampled_uniformly():
+    buffer, _, n_original = _fill_with_self_imitation(None)
+    share = n_original / buffer.demo_size()
+    originals = np.concatenate([buffer.sample(500, offline=True).observations["vec"][:, 1].numpy() for _ in range(20)])
+    assert share < 0.25
+    assert abs(originals.mean() - share) < 4 * np.sqrt(share * (1 - share) / len(originals))
+
+
+def test_original_demo_ratio_before_any_self_imitation_samples_the_demos():
+    rng = np.random.default_rng(22)
+    buffer = make_buffer(True, 500, original_demo_ratio=0.0)
+    buffer.add_demos(make_demo_dataset(rng, 10, True)[0])
+    assert buffer.original_demo_slots > 0
+    assert np.all(buffer.sample(64, offline=True).observations["vec"][:, 1].numpy() == 1.0)
+
+
+def test_original_demo_ratio_keeps_the_demos_when_the_store_is_full():
+    with pytest.warns(UserWarning, match="demo store is full"):
+        buffer, _, n_original = _fill_with_self_imitation(0.5, demo_buffer_size=300)
+    assert not buffer.demo.wrapped and buffer.demo_size() <= 300
+    # every original demo is still there
+    stored = buffer.demo.frames["vec"][: buffer.original_demo_slots, 0]
+    assert int(stored[buffer.demo.valid[: buffer.original_demo_slots, 0], 1].sum()) == n_original
+
+
+def test_original_demo_ratio_errors_and_old_pickles(tmp_path):
+    with pytest.raises(ValueError, match="original_demo_ratio must be None or in"):
+        make_buffer(True, 100, original_demo_ratio=1.5)
+    buffer, _, _ = _fill_with_self_imitation(0.5)
+    with pytest.raises(ValueError, match="demos added after .* self-imitated episodes"):
+        buffer.add_demos(make_demo_dataset(np.random.default_rng(0), 2, True)[0])
+    loaded = pickle.loads(pickle.dumps(buffer))
+    assert (loaded.original_demo_ratio, loaded.original_demo_slots) == (0.5, buffer.original_demo_slots)
+    # a buffer pickled before the option existed has neither attribute: it samples its demo store uniformly
+    for name in ("original_demo_ratio", "original_demo_slots"):
+        del loaded.__dict__[name]
+    assert loaded.original_demo_ratio is None
+    assert loaded.sample(64, offline=True).observations["vec"].shape == (64, 2)

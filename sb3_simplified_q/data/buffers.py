@@ -7,6 +7,7 @@ followed by one frame-only slot holding the final observation, so an episode of 
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import numpy as np
@@ -159,18 +160,22 @@ class EpisodeStore:
         frames = {key: array[slots, lane] for key, array in self.frames.items()}
         return frames, self.actions[slots[:-1], lane], self.rewards[slots[:-1], lane], self.terminals[slots[:-1], lane]
 
-    def sample_indices(self, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
+    def sample_indices(self, batch_size: int, low: int = 0, high: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """
         Draw transitions uniformly (rejection of the slots without a transition), with numpy's global RNG.
 
+        :param batch_size: Number of transitions
+        :param low: First slot to draw from
+        :param high: Slot after the last one to draw from (default: every written slot)
         :return: Slots and lanes, each (batch_size,)
         """
-        high = self.allocated if self.wrapped else int(self.pos.max())
-        slots = np.random.randint(0, high, size=batch_size)
+        if high is None:
+            high = self.allocated if self.wrapped else int(self.pos.max())
+        slots = np.random.randint(low, high, size=batch_size)
         lanes = np.random.randint(0, self.n_lanes, size=batch_size)
         rejected = np.flatnonzero(~self.valid[slots, lanes])
         while len(rejected) > 0:
-            slots[rejected] = np.random.randint(0, high, size=len(rejected))
+            slots[rejected] = np.random.randint(low, high, size=len(rejected))
             lanes[rejected] = np.random.randint(0, self.n_lanes, size=len(rejected))
             rejected = rejected[~self.valid[slots[rejected], lanes[rejected]]]
         return slots, lanes
@@ -215,6 +220,10 @@ class _DemoBufferMixin:
     device: th.device
     n_envs: int
     buffer_size: int
+    # (class defaults: a buffer pickled before these existed samples its demo store uniformly, as it did)
+    original_demo_ratio: float | None = None
+    #: Slots 0 .. original_demo_slots - 1 of the demo store hold the demos given to ``add_demos``
+    original_demo_slots: int = 0
 
     def _setup(
         self,
@@ -229,6 +238,7 @@ class _DemoBufferMixin:
         augment_offline: bool,
         augment_online: bool,
         demo_buffer_size: int | None,
+        original_demo_ratio: float | None = None,
     ) -> None:
         # optimize_memory_usage is accepted for SB3 compatibility: these buffers always store each observation once
         if not isinstance(self.action_space, spaces.Box):
@@ -240,6 +250,10 @@ class _DemoBufferMixin:
             raise ValueError(f"demo_ratio must be in [0, 1], got {demo_ratio}")
         if n_steps < 1:
             raise ValueError(f"n_steps must be at least 1, got {n_steps}")
+        if original_demo_ratio is not None and not 0.0 <= original_demo_ratio <= 1.0:
+            raise ValueError(f"original_demo_ratio must be None or in [0, 1], got {original_demo_ratio}")
+        self.original_demo_ratio = original_demo_ratio
+        self._warned_demo_store_full = False
         self.optimize_memory_usage = False
         self.handle_timeout_termination = handle_timeout_termination
         self.n_steps = n_steps
@@ -273,6 +287,7 @@ class _DemoBufferMixin:
         self.demo = self._new_store(self.demo_buffer_size, 1, preallocate=False)
         self.online = self._new_store(self.buffer_size, self.n_envs, preallocate=False)
         self.n_self_imitated = 0
+        self.original_demo_slots = 0
 
     def truncate_last_trajectory(self) -> None:
         """End the running episode of every env at its newest transition (SB3's ``HerReplayBuffer`` API)."""
@@ -378,6 +393,16 @@ class _DemoBufferMixin:
         episode = self.online.last_episode(lane)
         if episode is not None and len(episode[1]) + 1 <= self.demo.capacity:
             frames, actions, rewards, terminals = episode
+            if self.original_demo_ratio is not None and (
+                self.demo.wrapped or int(self.demo.pos[0]) + len(actions) + 1 > self.demo.capacity
+            ):  # the store is full: writing on would overwrite the original demos that the ratio keeps a share for
+                if not self._warned_demo_store_full:
+                    warnings.warn(
+                        f"The demo store is full ({self.demo.capacity} slots): with original_demo_ratio set, successful "
+                        "episodes are no longer added, so the original demos are kept; raise demo_buffer_size to add more"
+                    )
+                    self._warned_demo_store_full = True
+                return
             self.demo.write(0, frames, actions, rewards, terminals, end=True)
             self.n_self_imitated += 1
 
@@ -392,6 +417,11 @@ class _DemoBufferMixin:
         :return: Number of transitions added
         """
         dataset = validate_dataset(dataset, self.observation_space, self.action_space, key_map=key_map, source=source)
+        if self.original_demo_ratio is not None and self.n_self_imitated > 0:
+            raise ValueError(
+                f"{source}: demos added after {self.n_self_imitated} self-imitated episodes; with original_demo_ratio "
+                "set, the original demos must come first (add them before the online phase)"
+            )
         longest = max(len(episode) for episode in dataset.episodes)
         if longest + 1 > self.demo.capacity:
             raise DemoDataError(
@@ -405,7 +435,24 @@ class _DemoBufferMixin:
             }
             actions = 2.0 * (episode.actions - low) / (high - low) - 1.0
             self.demo.write(0, frames, actions, episode.rewards, episode.dones, end=True)
+        if self.n_self_imitated == 0:
+            self.original_demo_slots = self.demo.capacity if self.demo.wrapped else int(self.demo.pos[0])
         return len(dataset)
+
+    def _demo_indices(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """
+        Slots and lanes of ``n`` demo-store transitions: uniform over the store, or, with ``original_demo_ratio`` and
+        self-imitated episodes in the store, that share (rounded at random) from the original demos and the rest
+        from the self-imitated episodes.
+        """
+        split, end = self.original_demo_slots, int(self.demo.pos[0])
+        if self.original_demo_ratio is None or split == 0 or self.demo.wrapped or end <= split:
+            return self.demo.sample_indices(n)
+        expected = n * self.original_demo_ratio
+        n_original = min(n, int(expected) + int(np.random.random() < expected - int(expected)))
+        original = self.demo.sample_indices(n_original, high=split)
+        imitated = self.demo.sample_indices(n - n_original, low=split, high=end)
+        return np.concatenate([original[0], imitated[0]]), np.concatenate([original[1], imitated[1]])
 
     def _demo_count(self, batch_size: int, offline: bool) -> int:
         if offline or self.online_size() == 0:
@@ -433,7 +480,7 @@ class _DemoBufferMixin:
             n = part.stop - part.start
             if n == 0:
                 continue
-            slots, lanes = store.sample_indices(n)
+            slots, lanes = self._demo_indices(n) if store is self.demo else store.sample_indices(n)
             returns[part], dones[part], discounts[part], next_slots = store.n_step(slots, lanes, self.n_steps, self.gamma, env)
             actions[part] = store.actions[slots, lanes]
             for key in obs:
@@ -485,6 +532,10 @@ class DemoReplayBuffer(_DemoBufferMixin, ReplayBuffer):
     :param augment_offline: Random-shift image observations in batches sampled with ``offline=True``
     :param augment_online: Random-shift image observations in the other batches
     :param demo_buffer_size: Demo store size (default ``buffer_size``); it wraps when full, dropping the oldest demos
+    :param original_demo_ratio: Share of the demo store's samples drawn from the original demos (those given to
+        ``add_demos``), the rest from the self-imitated episodes; ``None`` (default, the paper): uniform over the demo
+        store, so the original demos' share falls as successful episodes join it. When set, the original demos are
+        never overwritten: self-imitation stops (with a warning) once the demo store is full
     """
 
     def __init__(
@@ -504,6 +555,7 @@ class DemoReplayBuffer(_DemoBufferMixin, ReplayBuffer):
         augment_offline: bool = True,
         augment_online: bool = False,
         demo_buffer_size: int | None = None,
+        original_demo_ratio: float | None = None,
     ):
         BaseBuffer.__init__(self, buffer_size, observation_space, action_space, device, n_envs=n_envs)
         if not isinstance(observation_space, spaces.Box):
@@ -522,6 +574,7 @@ class DemoReplayBuffer(_DemoBufferMixin, ReplayBuffer):
             augment_offline,
             augment_online,
             demo_buffer_size,
+            original_demo_ratio,
         )
 
     @property
@@ -578,6 +631,7 @@ class DictDemoReplayBuffer(_DemoBufferMixin, DictReplayBuffer):
         augment_offline: bool = True,
         augment_online: bool = False,
         demo_buffer_size: int | None = None,
+        original_demo_ratio: float | None = None,
     ):
         BaseBuffer.__init__(self, buffer_size, observation_space, action_space, device, n_envs=n_envs)
         if not isinstance(observation_space, spaces.Dict):
@@ -594,6 +648,7 @@ class DictDemoReplayBuffer(_DemoBufferMixin, DictReplayBuffer):
             augment_offline,
             augment_online,
             demo_buffer_size,
+            original_demo_ratio,
         )
 
     @property
