@@ -5,7 +5,7 @@ gradient steps. Each run checkpoints after every evaluation (``--checkpoint``), 
 resumes the runs where they stopped and skips the finished ones (their last evaluation is in the records).
 
     python scripts/robomimic_study.py --tasks RobomimicLift-v0 RobomimicCan-v0 --steps 50000 --jobs 2
-    python scripts/robomimic_study.py --quality mh ...   # the scripted mixed-skill (MH) demos, runs named rm-*-mh-*
+    python scripts/robomimic_study.py --quality mh ...   # scripted mixed-skill (MH) demos, horizon 500, rm-*-mh-*
 
 ``--jobs`` runs at a time, one PyTorch thread each. The records go to ``docs/records/robomimic_study.jsonl``;
 ``python scripts/study_report.py docs/records/robomimic_study.jsonl`` prints the table, with each seed's best
@@ -74,6 +74,7 @@ def command(config: str, env: str, seed: int, args: argparse.Namespace) -> list[
         "--kwargs", json.dumps(kwargs),
         "--out", args.records,
         "--checkpoint", os.path.join(args.checkpoints, f"{tag(config, args)}-{env}-{seed}"),
+        *(["--env-kwargs", json.dumps({"horizon": "mh"})] if args.quality == "mh" else []),  # robomimic's MH horizon
     ]  # fmt: skip
 
 

@@ -856,7 +856,7 @@ def test_original_demo_ratio_errors_and_old_pickles(tmp_path):
     with pytest.raises(ValueError, match="original_demo_ratio must be None or in"):
         make_buffer(True, 100, original_demo_ratio=1.5)
     buffer, _, _ = _fill_with_self_imitation(0.5)
-    with pytest.raises(ValueError, match="demos added after .* self-imitated episodes"):
+    with pytest.raises(ValueError, match=r"demos added after .* self-imitated episodes"):
         buffer.add_demos(make_demo_dataset(np.random.default_rng(0), 2, True)[0])
     loaded = pickle.loads(pickle.dumps(buffer))
     assert (loaded.original_demo_ratio, loaded.original_demo_slots) == (0.5, buffer.original_demo_slots)

@@ -365,4 +365,5 @@ def test_robomimic_study_commands_and_finished_runs(tmp_path):
     mh = driver.command("sq", "RobomimicLift-v0", 2, SimpleNamespace(**{**vars(args), "quality": "mh"}))
     assert mh[mh.index("--name") + 1] == "rm-sq-mh-20k" and mh[mh.index("--demo-quality") + 1] == "mh"
     assert mh[mh.index("--checkpoint") + 1] == os.path.join("ck", "sq-mh-RobomimicLift-v0-2")
+    assert json.loads(mh[mh.index("--env-kwargs") + 1]) == {"horizon": "mh"} and "--env-kwargs" not in cmd
     assert not driver.finished(str(records), "rm-sq-mh-20k", "RobomimicLift-v0", 2, 20_000)
