@@ -207,6 +207,11 @@ class EpisodeStore:
         np.take(flat, slots * self.n_lanes + lanes, axis=0, out=out, mode="clip")
 
 
+def _stochastic_round(expected: float) -> int:
+    """Floor or ceil of ``expected`` at random, exact in expectation (numpy's global RNG)."""
+    return int(expected) + int(np.random.random() < expected - int(expected))
+
+
 def image_keys(obs_spaces: dict[str, spaces.Space]) -> dict[str, bool]:
     """Image key -> whether the image is channel-first (SB3's ``is_image_space`` conventions)."""
     return {key: is_image_space_channels_first(space) for key, space in obs_spaces.items() if is_image_space(space)}
@@ -445,11 +450,11 @@ class _DemoBufferMixin:
         self-imitated episodes in the store, that share (rounded at random) from the original demos and the rest
         from the self-imitated episodes.
         """
+        # (with the ratio set the store wraps only when the original demos alone fill it: then split is its capacity)
         split, end = self.original_demo_slots, int(self.demo.pos[0])
-        if self.original_demo_ratio is None or split == 0 or self.demo.wrapped or end <= split:
+        if self.original_demo_ratio is None or split == 0 or end <= split:
             return self.demo.sample_indices(n)
-        expected = n * self.original_demo_ratio
-        n_original = min(n, int(expected) + int(np.random.random() < expected - int(expected)))
+        n_original = _stochastic_round(n * self.original_demo_ratio)
         original = self.demo.sample_indices(n_original, high=split)
         imitated = self.demo.sample_indices(n - n_original, low=split, high=end)
         return np.concatenate([original[0], imitated[0]]), np.concatenate([original[1], imitated[1]])
@@ -465,7 +470,7 @@ class _DemoBufferMixin:
             expected = batch_size * self.demo_size() / (self.demo_size() + self.online_size())
         else:
             expected = batch_size * self.demo_ratio
-        return int(expected) + int(np.random.random() < expected - int(expected))
+        return _stochastic_round(expected)
 
     def _sample_dict(
         self, batch_size: int, env: VecNormalize | None, offline: bool
