@@ -352,8 +352,11 @@ def test_actions_in_other_units_are_rescaled_on_request(minari_store):
     for episode in dataset.episodes:
         episode.actions = episode.actions * 2.0  # in [-2, 2]
     source = write_raw_minari(dataset, "test/wide-v0", action_bounds=(-2.0, 2.0))
-    with pytest.raises(DemoDataError, match=r"the dataset declares its actions in \[\[-2. -2.\], \[2. 2.\]\].*"
-                       r"action_range=\(low, high\)"):
+    with pytest.raises(
+        DemoDataError,
+        match=r"the dataset declares its actions in \[\[-2. -2.\], \[2. 2.\]\].*"
+        r"action_range=\(low, high\)",
+    ):
         load_demos(source, observation_space=OBS_SPACE, action_space=ACTION_SPACE)
     rescaled = load_demos(source, observation_space=OBS_SPACE, action_space=ACTION_SPACE, action_range=(-2.0, 2.0))
     for found, expected in zip(rescaled.episodes, make_dataset().episodes):

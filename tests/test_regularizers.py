@@ -120,7 +120,11 @@ def test_cql_margin_by_hand():
     assert value.item() == 0.0 and low.grad.abs().sum() == 0
     # a margin per critic broadcasts over (K, B); without a margin the hinge is at the data value
     per_critic = cql_penalty(
-        th.stack([q_sampled, q_sampled]).detach(), sampled, th.stack([q_data, q_data]).detach(), data_actions, "margin",
+        th.stack([q_sampled, q_sampled]).detach(),
+        sampled,
+        th.stack([q_data, q_data]).detach(),
+        data_actions,
+        "margin",
         margin=th.tensor([0.0, 2.0])[:, None, None],
     )
     no_margin = cql_penalty(q_sampled.detach(), sampled, q_data.detach(), data_actions, mode="margin")
