@@ -31,6 +31,8 @@ CONFIGS: dict[str, tuple[str, dict]] = {
     "cql": ("cql", {"cql_mode": "margin", "actor_bc_coef": 1.0, "actor_bc_scale": "grad", "ent_coef": 0.01}),
     "sq": ("simplified_q", {"cql_mode": "margin", "actor_bc_coef": 1.0, "actor_bc_scale": "grad", "ent_coef": 0.01}),
 }
+#: The same with the TD targets raised to the demos' Monte Carlo returns to go (``return_floor``)
+CONFIGS.update({f"{name}-floor": (CONFIGS[name][0], {**CONFIGS[name][1], "return_floor": True}) for name in ("cql", "sq")})
 
 
 def finished(records: str, name: str, env: str, seed: int, steps: int) -> bool:

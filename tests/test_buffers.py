@@ -10,7 +10,7 @@ from stable_baselines3.common.envs import SimpleMultiObsEnv
 from stable_baselines3.common.utils import set_random_seed
 
 from sb3_simplified_q.common.augment import random_shift
-from sb3_simplified_q.data.buffers import DemoReplayBuffer, DictDemoReplayBuffer, EpisodeStore
+from sb3_simplified_q.data.buffers import DemoReplayBuffer, DictDemoReplayBuffer, EpisodeStore, discounted_returns_to_go
 from sb3_simplified_q.data.datasets import DemoDataError, DemoDataset, Episode
 
 IMG_SHAPE = (3, 8, 8)
@@ -865,3 +865,101 @@ def test_original_demo_ratio_errors_and_old_pickles(tmp_path):
         del loaded.__dict__[name]
     assert loaded.original_demo_ratio is None
     assert loaded.sample(64, offline=True).observations["vec"].shape == (64, 2)
+
+
+# --- Monte Carlo returns to go (return_floor) ---
+
+
+def test_discounted_returns_to_go_by_hand():
+    rewards = np.array([1.0, 2.0, 3.0], np.float32)
+    # G_2 = 3, G_1 = 2 + 0.5 * 3, G_0 = 1 + 0.5 * 3.5
+    np.testing.assert_allclose(discounted_returns_to_go(rewards, np.array([0, 0, 1], bool), 0.5), [2.75, 3.5, 3.0])
+    # a termination inside the episode cuts the return; after it only a truncation follows: unknown
+    out = discounted_returns_to_go(rewards, np.array([0, 1, 0], bool), 0.5)
+    np.testing.assert_allclose(out[:2], [2.0, 2.0])
+    assert np.isnan(out[2])
+    assert np.isnan(discounted_returns_to_go(rewards, np.zeros(3, bool), 0.5)).all()  # truncated: nothing known
+
+
+def brute_force_return_to_go(transitions: dict, newest: set, obs_id: int, gamma: float) -> float:
+    """Reference Monte Carlo return to go by a loop: -inf unless a termination follows in an episode that has ended."""
+    ret, k, current = 0.0, 0, obs_id
+    while True:
+        reward, terminated, end, next_id, _ = transitions[current]
+        ret += gamma**k * reward
+        k += 1
+        if terminated:
+            return ret
+        if end or current in newest:
+            return -np.inf
+        current = next_id
+
+
+@pytest.mark.parametrize("dict_obs", [False, True])
+@pytest.mark.parametrize("n_envs", [1, 2])
+def test_return_floor_matches_brute_force(dict_obs, n_envs):
+    """Online episodes (terminations, timeouts, restarts without done, wraps) and their self-imitated copies."""
+    gamma = 0.9
+    rng = np.random.default_rng(5 + n_envs)
+    np.random.seed(1)
+    buffer = make_buffer(dict_obs, 150 * n_envs, n_envs=n_envs, n_steps=3, gamma=gamma, return_floor=True)
+    recorder = Recorder(buffer, n_envs, dict_obs, rng, success_prob=0.5)
+    for step in range(450):
+        recorder.step()
+        if step in (3, 200, 449):
+            batch = buffer.sample(256)
+            newest = set(recorder.newest.values())
+            floor = buffer.last_return_floor
+            assert floor.shape == (256,) and floor.dtype == np.float32
+            expected = [
+                brute_force_return_to_go(recorder.transitions, newest, int(i), gamma) for i in obs_ids(batch.observations)
+            ]
+            np.testing.assert_allclose(floor, np.array(expected, np.float32), rtol=1e-5, atol=1e-5)
+    assert np.isfinite(floor).any() and np.isinf(floor).any()  # both kinds were sampled
+    assert buffer.n_self_imitated > 0
+
+
+@pytest.mark.parametrize("dict_obs", [False, True])
+def test_return_floor_of_demos_with_inner_dones_and_truncations(dict_obs):
+    gamma = 0.8
+    dataset, transitions = make_demo_dataset(np.random.default_rng(3), 30, dict_obs)
+    buffer = make_buffer(dict_obs, 100, n_steps=2, gamma=gamma, demo_buffer_size=1000, return_floor=True)
+    buffer.add_demos(dataset)
+    batch = buffer.sample(256, offline=True)
+    expected = [brute_force_return_to_go(transitions, set(), int(i), gamma) for i in obs_ids(batch.observations)]
+    np.testing.assert_allclose(buffer.last_return_floor, np.array(expected, np.float32), rtol=1e-5, atol=1e-5)
+    assert np.isfinite(buffer.last_return_floor).any() and np.isinf(buffer.last_return_floor).any()
+
+
+def test_return_floor_off_keeps_no_returns_and_old_stores_load(tmp_path):
+    buffer = make_buffer(False, 50)
+    assert buffer.demo.returns_to_go is None and buffer.online.returns_to_go is None
+    recorder = Recorder(buffer, 1, False, np.random.default_rng(0))
+    for _ in range(30):
+        recorder.step()
+    buffer.sample(8)
+    assert buffer.last_return_floor is None
+    # a store pickled before the option existed (no returns_to_go attribute) still grows and samples
+    old = make_buffer(False, 50)
+    del old.online.__dict__["returns_to_go"], old.online.__dict__["return_gamma"]
+    loaded = pickle.loads(pickle.dumps(old))
+    recorder = Recorder(loaded, 1, False, np.random.default_rng(0))
+    for _ in range(30):
+        recorder.step()
+    assert loaded.sample(8).rewards.shape == (8, 1)
+
+
+def test_return_floor_survives_a_pickle_and_refuses_normalised_rewards():
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    buffer = make_buffer(False, 60, gamma=0.9, return_floor=True)
+    recorder = Recorder(buffer, 1, False, np.random.default_rng(2))
+    for _ in range(60):
+        recorder.step()
+    loaded = pickle.loads(pickle.dumps(buffer))
+    np.testing.assert_array_equal(loaded.online.returns_to_go, buffer.online.returns_to_go)
+    env = VecNormalize(DummyVecEnv([lambda: gym.make("Pendulum-v1")]), norm_obs=False, norm_reward=True)
+    with pytest.raises(ValueError, match="return_floor with a VecNormalize env that normalises rewards"):
+        loaded.sample(8, env=env)
+    env.norm_reward = False
+    assert loaded.sample(8, env=env).rewards.shape == (8, 1)

@@ -142,3 +142,37 @@ def test_offline_phase_beats_no_offline_phase():
         results[offline_steps] = successes
     assert all(results[200]), results
     assert not any(results[0]), results
+
+
+def chain_value_error(seed: int, return_floor: bool, steps: int = 400) -> float:
+    """
+    Mean |Q(s, a_demo) - G(s)| over the states of a 40-state chain after ``steps`` offline gradient steps on two demos,
+    with the class's ``"auto"`` settings with demos (margin CQL, NTK term, BC term, 3-step returns), batch 64.
+    """
+    env = ChainEnv(n_states=40, horizon=60)
+    model = SimplifiedQ(
+        "MlpPolicy",
+        env,
+        demos=chain_demos(env, 2),
+        return_floor=return_floor,
+        batch_size=64,
+        policy_kwargs=dict(net_arch=[64, 64]),
+        seed=seed,
+        device="cpu",
+    )
+    model.set_logger(configure(None, [""]))
+    model.learn_offline(steps)
+    obs = th.as_tensor(np.stack([env.obs(i) for i in range(39)]))
+    with th.no_grad():
+        q = th.cat(model.critic(obs, th.ones(39, 1)), dim=1).min(dim=1).values.numpy()
+    return float(np.abs(q - 0.99 ** (38 - np.arange(39))).mean())
+
+
+def test_return_floor_brings_a_sparse_reward_to_the_first_states():
+    """
+    The reward is 38 steps from the start: without the floor the values are still far below the returns (and below 0 at
+    the start) after 400 steps; with it they are close. Measured (seeds 0 / 1 / 2) after 400 steps: with the floor
+    0.125 / 0.107 / 0.163, without 0.759 / 0.606 / 0.803.
+    """
+    assert chain_value_error(0, return_floor=True) < 0.25
+    assert chain_value_error(0, return_floor=False) > 0.45

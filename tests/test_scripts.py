@@ -367,3 +367,8 @@ def test_robomimic_study_commands_and_finished_runs(tmp_path):
     assert mh[mh.index("--checkpoint") + 1] == os.path.join("ck", "sq-mh-RobomimicLift-v0-2")
     assert json.loads(mh[mh.index("--env-kwargs") + 1]) == {"horizon": "mh"} and "--env-kwargs" not in cmd
     assert not driver.finished(str(records), "rm-sq-mh-20k", "RobomimicLift-v0", 2, 20_000)
+    # the Monte Carlo floor: the same settings and return_floor, its own name and checkpoints
+    floor = driver.command("sq-floor", "RobomimicCan-v0", 0, args)
+    assert floor[floor.index("--name") + 1] == "rm-sq-floor-20k"
+    assert json.loads(floor[floor.index("--kwargs") + 1]) == {**driver.CONFIGS["sq"][1], "return_floor": True}
+    assert floor[floor.index("--checkpoint") + 1] == os.path.join("ck", "sq-floor-RobomimicCan-v0-0")

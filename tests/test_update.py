@@ -873,3 +873,32 @@ def test_batch_renorm_statistics_with_a_target_critic(monkeypatch):
         assert not th.equal(norm.ra_mean, th.zeros_like(norm.ra_mean))
         th.testing.assert_close(target.ra_mean, norm.ra_mean)
         th.testing.assert_close(target.ra_var, norm.ra_var)
+
+
+@pytest.mark.parametrize("floor_offset", [None, -1.0, 1.0])
+def test_return_floor_raises_the_target_to_the_return_to_go(floor_offset, monkeypatch):
+    """
+    With ``return_floor=True`` the target is ``max(R + gamma^n Q(s_n, a_n), G)``, ``G`` the buffer's return to go of the
+    transition (-inf: unknown, the target is the TD one); read back from the output bias's gradient as above.
+    """
+    gamma, n_steps = 0.9, 3
+    model = make_model(gamma=gamma, n_steps=n_steps, cql_alpha=0.0, ntk_coef=0.0, dr3_coef=0.0, return_floor=True)
+    assert model.replay_buffer.return_floor
+    batch = fixed_batch(batch=1, discount=gamma**n_steps, rewards=[0.5])
+    with th.no_grad():
+        next_actions = model.actor(batch.next_observations, deterministic=True)
+        td_target = 0.5 + gamma**n_steps * q_values(model.critic, batch.next_observations, next_actions).min().item()
+    floor = -np.inf if floor_offset is None else td_target + floor_offset
+    model.replay_buffer.last_return_floor = np.array([floor], np.float32)
+    critic_before = one_update(model, monkeypatch, batch)["critic"]
+    q_data = q_values(critic_before, batch.observations, batch.actions)[0, 0].item()
+    target = q_data - model.critic.heads[0].bias.grad.item()
+    assert target == pytest.approx(max(td_target, floor), abs=1e-5)
+    assert model.logger.name_to_value["train/return_floor_raised"] == (1.0 if floor_offset == 1.0 else 0.0)
+
+
+def test_return_floor_needs_a_demo_replay_buffer():
+    from stable_baselines3.common.buffers import ReplayBuffer
+
+    with pytest.raises(ValueError, match="return_floor=True needs a DemoReplayBuffer"):
+        make_model(return_floor=True, replay_buffer_class=ReplayBuffer)

@@ -37,7 +37,15 @@ class EpisodeStore:
     :param obs_dtypes: Observation key -> dtype
     :param action_dim: Action dimension
     :param preallocate: Allocate ``capacity`` slots now (else grow geometrically as data arrives)
+    :param return_gamma: When set, the store also keeps each transition's discounted Monte Carlo return to go
+        (``returns_to_go``, to the first termination that follows it in its episode) with this discount; NaN where it
+        is not known (an episode still running, a transition followed by a truncation only, an episode not whole in
+        the store)
     """
+
+    # (class defaults: a store pickled before these existed keeps no returns to go)
+    return_gamma: float | None = None
+    returns_to_go: np.ndarray | None = None
 
     def __init__(
         self,
@@ -47,6 +55,7 @@ class EpisodeStore:
         obs_dtypes: dict[str, np.dtype],
         action_dim: int,
         preallocate: bool,
+        return_gamma: float | None = None,
     ):
         if capacity < 2:
             raise ValueError(f"An episode store needs at least 2 slots per lane, got {capacity}")
@@ -59,6 +68,8 @@ class EpisodeStore:
         self.terminals = np.zeros((0, n_lanes), dtype=bool)  # true termination (no bootstrap)
         self.stops = np.zeros((0, n_lanes), dtype=bool)  # termination or last transition of an episode
         self.valid = np.zeros((0, n_lanes), dtype=bool)  # slot holds a sampleable transition
+        self.return_gamma = return_gamma
+        self.returns_to_go = None if return_gamma is None else np.zeros((0, n_lanes), dtype=np.float32)
         self.pos = np.zeros(n_lanes, dtype=np.int64)  # next slot to write
         self.wrapped = False
         self.running = np.zeros(n_lanes, dtype=bool)  # an episode is in progress (pending frame at pos)
@@ -68,23 +79,26 @@ class EpisodeStore:
             self._grow(capacity)
 
     def _arrays(self) -> dict[str, np.ndarray]:
-        return {
+        arrays = {
             "actions": self.actions,
             "rewards": self.rewards,
             "terminals": self.terminals,
             "stops": self.stops,
             "valid": self.valid,
         }
+        if self.returns_to_go is not None:
+            arrays["returns_to_go"] = self.returns_to_go
+        return arrays
 
     def _grow(self, size: int) -> None:
-        def grown(array: np.ndarray) -> np.ndarray:
-            new = np.zeros((size, *array.shape[1:]), dtype=array.dtype)
+        def grown(array: np.ndarray, fill: float = 0) -> np.ndarray:
+            new = np.full((size, *array.shape[1:]), fill, dtype=array.dtype)
             new[: self.allocated] = array
             return new
 
         self.frames = {key: grown(array) for key, array in self.frames.items()}
         for name, array in self._arrays().items():
-            setattr(self, name, grown(array))
+            setattr(self, name, grown(array, np.nan if name == "returns_to_go" else 0))
         self.allocated = size
 
     @property
@@ -131,8 +145,22 @@ class EpisodeStore:
         self.valid[slots[-1], lane] = False
         self.episode_length[lane] = (self.episode_length[lane] if self.running[lane] else 0) + k
         self.running[lane] = not end
+        if self.returns_to_go is not None:
+            self.returns_to_go[slots, lane] = np.nan
+            if end:
+                self._write_returns_to_go(lane, int(slots[-1]))
         self.wrapped |= start + k + end >= self.capacity
         self.pos[lane] = (start + k + end) % self.capacity
+
+    def _write_returns_to_go(self, lane: int, final_slot: int) -> None:
+        """The discounted returns to go of the episode of a lane that just ended (its final frame at ``final_slot``)."""
+        assert self.returns_to_go is not None and self.return_gamma is not None
+        length = int(self.episode_length[lane])
+        if length + 1 > self.capacity:  # its first transitions were overwritten
+            return
+        slots = (final_slot - length + np.arange(length)) % self.capacity
+        rewards, terminals = self.rewards[slots, lane], self.terminals[slots, lane]
+        self.returns_to_go[slots, lane] = discounted_returns_to_go(rewards, terminals, self.return_gamma)
 
     def pending_frame(self, lane: int) -> dict[str, np.ndarray] | None:
         """:return: The pending next observation of the running episode of a lane (``None`` if none is running)"""
@@ -207,6 +235,27 @@ class EpisodeStore:
         np.take(flat, slots * self.n_lanes + lanes, axis=0, out=out, mode="clip")
 
 
+def discounted_returns_to_go(rewards: np.ndarray, terminals: np.ndarray, gamma: float) -> np.ndarray:
+    """
+    Discounted Monte Carlo returns to go of one episode, cut at its terminations: ``G_t = sum_{t <= i <= j} gamma^(i - t)
+    r_i`` with ``j`` the first termination at or after ``t``; NaN where no termination follows (a truncated end).
+
+    :param rewards: The episode's rewards, (T,)
+    :param terminals: Its true terminations, (T,)
+    :param gamma: Discount factor
+    :return: ``G_0 .. G_{T-1}``, float32, (T,)
+    """
+    returns = np.full(len(rewards), np.nan, dtype=np.float64)
+    running, known = 0.0, False
+    for t in range(len(rewards) - 1, -1, -1):
+        if terminals[t]:
+            running, known = 0.0, True
+        running = float(rewards[t]) + gamma * running
+        if known:
+            returns[t] = running
+    return returns.astype(np.float32)
+
+
 def _stochastic_round(expected: float) -> int:
     """Floor or ceil of ``expected`` at random, exact in expectation (numpy's global RNG)."""
     return int(expected) + int(np.random.random() < expected - int(expected))
@@ -229,6 +278,9 @@ class _DemoBufferMixin:
     original_demo_ratio: float | None = None
     #: Slots 0 .. original_demo_slots - 1 of the demo store hold the demos given to ``add_demos``
     original_demo_slots: int = 0
+    return_floor: bool = False
+    #: The Monte Carlo returns to go of the last batch sampled (-inf where unknown), with ``return_floor``; else None
+    last_return_floor: np.ndarray | None = None
 
     def _setup(
         self,
@@ -244,6 +296,7 @@ class _DemoBufferMixin:
         augment_online: bool,
         demo_buffer_size: int | None,
         original_demo_ratio: float | None = None,
+        return_floor: bool = False,
     ) -> None:
         # optimize_memory_usage is accepted for SB3 compatibility: these buffers always store each observation once
         if not isinstance(self.action_space, spaces.Box):
@@ -258,6 +311,8 @@ class _DemoBufferMixin:
         if original_demo_ratio is not None and not 0.0 <= original_demo_ratio <= 1.0:
             raise ValueError(f"original_demo_ratio must be None or in [0, 1], got {original_demo_ratio}")
         self.original_demo_ratio = original_demo_ratio
+        self.return_floor = bool(return_floor)
+        self.last_return_floor = None
         self._warned_demo_store_full = False
         self.optimize_memory_usage = False
         self.handle_timeout_termination = handle_timeout_termination
@@ -285,6 +340,7 @@ class _DemoBufferMixin:
             obs_dtypes={key: space.dtype for key, space in self._obs_spaces.items()},
             action_dim=int(np.prod(self.action_space.shape)),
             preallocate=preallocate,
+            return_gamma=self.gamma if self.return_floor else None,
         )
 
     def reset(self) -> None:
@@ -481,16 +537,27 @@ class _DemoBufferMixin:
         next_obs = {key: np.empty_like(value) for key, value in obs.items()}
         actions = np.empty((batch_size, self.online.actions.shape[-1]), dtype=np.float32)
         returns, dones, discounts = (np.empty(batch_size, dtype=dtype) for dtype in (np.float32, np.float32, np.float32))
+        floor = np.full(batch_size, -np.inf, dtype=np.float32) if self.return_floor else None
+        if floor is not None and env is not None and env.norm_reward:
+            raise ValueError(
+                "return_floor with a VecNormalize env that normalises rewards: the returns to go are stored unnormalised "
+                "(and its rewards are clipped), so they bound nothing; use norm_reward=False or return_floor=False"
+            )
         for store, part in ((self.demo, slice(0, n_demo)), (self.online, slice(n_demo, batch_size))):
             n = part.stop - part.start
             if n == 0:
                 continue
             slots, lanes = self._demo_indices(n) if store is self.demo else store.sample_indices(n)
             returns[part], dones[part], discounts[part], next_slots = store.n_step(slots, lanes, self.n_steps, self.gamma, env)
+            if floor is not None:
+                assert store.returns_to_go is not None
+                known = store.returns_to_go[slots, lanes]
+                floor[part] = np.where(np.isnan(known), -np.inf, known)
             actions[part] = store.actions[slots, lanes]
             for key in obs:
                 store.gather(key, slots, lanes, out=obs[key][part])
                 store.gather(key, next_slots, lanes, out=next_obs[key][part])
+        self.last_return_floor = floor
         obs, next_obs = self._normalize_dict(obs, env), self._normalize_dict(next_obs, env)
         if self.augment_offline if offline else self.augment_online:
             for key, channels_first in self._image_keys.items():
@@ -541,6 +608,9 @@ class DemoReplayBuffer(_DemoBufferMixin, ReplayBuffer):
         ``add_demos``), the rest from the self-imitated episodes; ``None`` (default, the paper): uniform over the demo
         store, so the original demos' share falls as successful episodes join it. When set, the original demos are
         never overwritten: self-imitation stops (with a warning) once the demo store is full
+    :param return_floor: Keep each transition's discounted Monte Carlo return to go (episodes that end in a
+        termination; the discount is ``gamma``) and give it with every batch as ``last_return_floor`` (-inf where it
+        is not known), the lower bound of the TD target of ``SimplifiedQ(return_floor=True)``
     """
 
     def __init__(
@@ -561,6 +631,7 @@ class DemoReplayBuffer(_DemoBufferMixin, ReplayBuffer):
         augment_online: bool = False,
         demo_buffer_size: int | None = None,
         original_demo_ratio: float | None = None,
+        return_floor: bool = False,
     ):
         BaseBuffer.__init__(self, buffer_size, observation_space, action_space, device, n_envs=n_envs)
         if not isinstance(observation_space, spaces.Box):
@@ -580,6 +651,7 @@ class DemoReplayBuffer(_DemoBufferMixin, ReplayBuffer):
             augment_online,
             demo_buffer_size,
             original_demo_ratio,
+            return_floor,
         )
 
     @property
@@ -637,6 +709,7 @@ class DictDemoReplayBuffer(_DemoBufferMixin, DictReplayBuffer):
         augment_online: bool = False,
         demo_buffer_size: int | None = None,
         original_demo_ratio: float | None = None,
+        return_floor: bool = False,
     ):
         BaseBuffer.__init__(self, buffer_size, observation_space, action_space, device, n_envs=n_envs)
         if not isinstance(observation_space, spaces.Dict):
@@ -654,6 +727,7 @@ class DictDemoReplayBuffer(_DemoBufferMixin, DictReplayBuffer):
             augment_online,
             demo_buffer_size,
             original_demo_ratio,
+            return_floor,
         )
 
     @property

@@ -72,7 +72,7 @@ class LatentCacheReplayBuffer(DictDemoReplayBuffer):
     :param insert_batch_size: Steps that ``add`` queues before it encodes their images in one pass and stores them
         (earlier when the stores are read); 1 encodes and stores at every ``add``
     :param kwargs: ``n_steps``, ``gamma``, ``demo_ratio``, ``self_imitation``, ``augment_offline``, ``augment_online``,
-        ``demo_buffer_size`` (see ``DictDemoReplayBuffer``)
+        ``demo_buffer_size``, ``original_demo_ratio``, ``return_floor`` (see ``DictDemoReplayBuffer``)
     """
 
     def __init__(

@@ -124,6 +124,11 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         holds some when ``learn()`` starts: the target critic is then dropped), SAC's target critic without them
     :param target_update_interval: update the target network every ``target_update_interval`` gradient steps
     :param deterministic_backup: Leave the entropy term out of the target (as the released code)
+    :param return_floor: Raise each TD target to at least the transition's discounted Monte Carlo return to go,
+        where it is known: episodes in the buffer that ended in a termination (a success of robomimic's tasks),
+        demos and online episodes alike (not in the paper; the lower bound of Q-Transformer, Chebotar et al. 2023).
+        A sparse reward at the end of a long demo then reaches its first states at once instead of through
+        ``T / n_steps`` bootstraps. Needs a ``DemoReplayBuffer`` / ``DictDemoReplayBuffer`` (it keeps the returns)
     :param actor_bc_coef: Weight of a behaviour-cloning term in the actor loss (not in the paper; 0 disables it;
         ``"auto"``, the default: 1.0 with demonstrations, else 0):
         ``actor_bc_coef * scale * mean ||pi(s) - a||**2`` over the demo-store part of each batch, with ``pi(s)`` the
@@ -175,6 +180,8 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
     actor: Actor
     critic: FeatureCritic
     critic_target: FeatureCritic | None
+    # (class default: a model saved before the option existed loads without it)
+    return_floor: bool = False
 
     def __init__(
         self,
@@ -207,6 +214,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         use_target_network: bool | str = "auto",
         target_update_interval: int = 1,
         deterministic_backup: bool = True,
+        return_floor: bool = False,
         actor_bc_coef: float | str = "auto",
         actor_bc_scale: str = "grad",
         demos: DemoSource = None,
@@ -324,6 +332,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         self.use_target_network = (not has_demos) if use_target_network == "auto" else bool(use_target_network)
         self.target_update_interval = target_update_interval
         self.deterministic_backup = deterministic_backup
+        self.return_floor = bool(return_floor)
         self.demo_paths = demo_paths(demos)
         self._demo_dataset = None if self.demo_paths is not None else demos
         self.demo_filter_key = demo_filter_key
@@ -372,6 +381,13 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
             self._buffer_takes_n_steps = "n_steps" not in self.replay_buffer_kwargs
         if issubclass(self.replay_buffer_class, (DemoReplayBuffer, DictDemoReplayBuffer)):
             self.replay_buffer_kwargs = {"n_steps": self.n_steps, "gamma": self.gamma, **self.replay_buffer_kwargs}
+            if self.return_floor:
+                self.replay_buffer_kwargs["return_floor"] = True
+        elif self.return_floor:
+            raise ValueError(
+                f"return_floor=True needs a DemoReplayBuffer or DictDemoReplayBuffer (they keep the returns to go), got "
+                f"{self.replay_buffer_class.__name__}"
+            )
         n_steps, self.n_steps = self.n_steps, 1  # our buffers take n_steps themselves: silence SB3's warning
         try:
             with mixed_precision_resolved(self):
@@ -608,6 +624,10 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
                     if not self.deterministic_backup:
                         next_q = next_q - ent_coef * next_log_prob
                     target_q = data.rewards + (1 - data.dones) * discounts * next_q
+                    if self.return_floor:  # the Monte Carlo return to go where it is known (-inf elsewhere)
+                        floor = th.as_tensor(self.replay_buffer.last_return_floor, device=self.device)  # type: ignore[attr-defined]
+                        floored = (floor.unsqueeze(-1) > target_q).float().mean()
+                        target_q = th.maximum(target_q, floor.unsqueeze(-1))
 
                 td_loss = 0.5 * ((q_data.unsqueeze(-1) - target_q.unsqueeze(0)) ** 2).mean(dim=(1, 2)).sum()
                 critic_loss = td_loss
@@ -689,6 +709,8 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
                 }
                 if self.cql_weight_optimizer is not None:
                     step_stats["cql_weight"] = cql_weight
+                if self.return_floor:  # the share of TD targets that the floor raised
+                    step_stats["return_floor_raised"] = floored
                 if self.actor_bc_coef > 0:
                     step_stats["actor_bc_loss"] = bc_loss
                 if ent_coef_loss is not None:
