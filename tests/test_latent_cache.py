@@ -1,3 +1,5 @@
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch as th
@@ -101,6 +103,25 @@ def test_same_transitions_as_the_image_buffer(extractor):
     assert th.equal(a.observations["proprio"], b.observations["proprio"])
     assert th.equal(a.next_observations["proprio"], b.next_observations["proprio"])
     assert (a.discounts < 0.99**2).any()  # 3-step returns within episodes
+
+
+def test_return_floor_is_the_image_buffers(extractor):
+    """``return_floor`` reaches the cache's stores: the same returns to go as the image buffer, batch for batch."""
+    cached = make_buffer(extractor, augment_offline=False, n_steps=3, return_floor=True)
+    plain = DictDemoReplayBuffer(
+        1000, SPACE, ENV.action_space, device="cpu", augment_offline=False, n_steps=3, return_floor=True
+    )
+    demo = episode(10, 0, seed=1)
+    demo = replace(demo, dones=np.eye(10, dtype=bool)[-1])  # it ends in a termination
+    for buffer in (cached, plain):
+        buffer.add_demos(DemoDataset([demo]))
+        add_online(buffer, episode(9, 1000, seed=2))  # a truncated episode: no return known
+    np.random.seed(0)
+    cached.sample(128)
+    np.random.seed(0)
+    plain.sample(128)
+    np.testing.assert_array_equal(cached.last_return_floor, plain.last_return_floor)
+    assert np.isfinite(cached.last_return_floor).any() and np.isinf(cached.last_return_floor).any()
 
 
 def test_augmentation_uses_cached_shifted_copies(extractor):
