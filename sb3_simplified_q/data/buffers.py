@@ -38,7 +38,7 @@ class EpisodeStore:
     :param action_dim: Action dimension
     :param preallocate: Allocate ``capacity`` slots now (else grow geometrically as data arrives)
     :param return_gamma: When set, the store also keeps each transition's discounted Monte Carlo return to go
-        (``returns_to_go``, to the first termination that follows it in its episode) with this discount; NaN where it
+        (``returns_to_go``, to the first termination that follows it in its episode) with this discount; -inf where it
         is not known (an episode still running, a transition followed by a truncation only, an episode not whole in
         the store)
     """
@@ -98,7 +98,7 @@ class EpisodeStore:
 
         self.frames = {key: grown(array) for key, array in self.frames.items()}
         for name, array in self._arrays().items():
-            setattr(self, name, grown(array, np.nan if name == "returns_to_go" else 0))
+            setattr(self, name, grown(array, -np.inf if name == "returns_to_go" else 0))
         self.allocated = size
 
     @property
@@ -146,7 +146,7 @@ class EpisodeStore:
         self.episode_length[lane] = (self.episode_length[lane] if self.running[lane] else 0) + k
         self.running[lane] = not end
         if self.returns_to_go is not None:
-            self.returns_to_go[slots, lane] = np.nan
+            self.returns_to_go[slots, lane] = -np.inf
             if end:
                 self._write_returns_to_go(lane, int(slots[-1]))
         self.wrapped |= start + k + end >= self.capacity
@@ -160,7 +160,8 @@ class EpisodeStore:
             return
         slots = (final_slot - length + np.arange(length)) % self.capacity
         rewards, terminals = self.rewards[slots, lane], self.terminals[slots, lane]
-        self.returns_to_go[slots, lane] = discounted_returns_to_go(rewards, terminals, self.return_gamma)
+        returns = discounted_returns_to_go(rewards, terminals, self.return_gamma)
+        self.returns_to_go[slots, lane] = np.where(np.isnan(returns), -np.inf, returns)  # -inf: no bound
 
     def pending_frame(self, lane: int) -> dict[str, np.ndarray] | None:
         """:return: The pending next observation of the running episode of a lane (``None`` if none is running)"""
@@ -551,8 +552,7 @@ class _DemoBufferMixin:
             returns[part], dones[part], discounts[part], next_slots = store.n_step(slots, lanes, self.n_steps, self.gamma, env)
             if floor is not None:
                 assert store.returns_to_go is not None
-                known = store.returns_to_go[slots, lanes]
-                floor[part] = np.where(np.isnan(known), -np.inf, known)
+                floor[part] = store.returns_to_go[slots, lanes]
             actions[part] = store.actions[slots, lanes]
             for key in obs:
                 store.gather(key, slots, lanes, out=obs[key][part])

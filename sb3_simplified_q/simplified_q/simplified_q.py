@@ -626,8 +626,9 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
                     target_q = data.rewards + (1 - data.dones) * discounts * next_q
                     if self.return_floor:  # the Monte Carlo return to go where it is known (-inf elsewhere)
                         floor = th.as_tensor(self.replay_buffer.last_return_floor, device=self.device)  # type: ignore[attr-defined]
-                        floored = (floor.unsqueeze(-1) > target_q).float().mean()
-                        target_q = th.maximum(target_q, floor.unsqueeze(-1))
+                        floor = floor.unsqueeze(-1)
+                        floored = (floor > target_q).float().mean()
+                        target_q = th.maximum(target_q, floor)
 
                 td_loss = 0.5 * ((q_data.unsqueeze(-1) - target_q.unsqueeze(0)) ** 2).mean(dim=(1, 2)).sum()
                 critic_loss = td_loss
