@@ -84,7 +84,8 @@ DEFAULT_ENCODER = "shipped:hilp_vacuum_grasp"
 #: CPU-scale hyperparameters of Simplified Q shared by both modes (the paper's are in zoo_configs/simplified_q.yml).
 #: The rest are the class's "auto" settings with demonstrations (``AUTO_WITH_DEMOS``): CQL 1.0 in its margin form, NTK
 #: beta 0.2, 3-step returns, a BC term in the actor (1.0, scaled by the critic's action slope), a fixed entropy
-#: coefficient 0.01 and the online learning rate 5e-5 (docs/robomimic.md, docs/results.md); config.json records them
+#: coefficient 0.01, the online learning rate 5e-5 and the TD targets raised to the Monte Carlo returns to go
+#: (``return_floor``; docs/robomimic.md, docs/results.md); config.json records them
 CPU_HYPERPARAMS: dict[str, Any] = {
     "learning_rate": 3e-4,  # the offline phase's ("auto" online: 5e-5)
     "batch_size": 256,  # 128 demo + 128 online transitions online

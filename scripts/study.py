@@ -50,6 +50,7 @@ BASE_KWARGS: dict[str, Any] = {
     "cql_mode": "weighted",
     "actor_bc_coef": 0.0,
     "ntk_coef": 0.2,
+    "return_floor": False,  # (the class's "auto" with demos is True)
     "policy_kwargs": {
         "net_arch": {"pi": [64, 64], "qf": [256, 256]},
         "activation_fn": nn.Tanh,

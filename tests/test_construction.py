@@ -40,7 +40,10 @@ def test_defaults_are_the_documented_ones():
     assert (model.tau, model.gamma, model.gradient_steps) == (0.005, 0.99, -1)
     assert (model.train_freq.frequency, model.train_freq.unit) == (1, TrainFrequencyUnit.EPISODE)
     assert model.action_noise is None and model.replay_buffer_class is DemoReplayBuffer
-    assert model.optimize_memory_usage is False and model.replay_buffer_kwargs == {"n_steps": 1, "gamma": 0.99}
+    assert model.optimize_memory_usage is False
+    # (the buffer keeps the returns to go with ``return_floor="auto"``: demos may come later; the floor is off without)
+    assert model.replay_buffer_kwargs == {"n_steps": 1, "gamma": 0.99, "return_floor": True}
+    assert model.return_floor_setting == "auto" and model.return_floor is False and model.replay_buffer.return_floor
     # ``"auto"`` without demos: SAC's online settings
     assert (model.n_steps_setting, model.cql_alpha_setting, model.ntk_coef_setting) == ("auto", "auto", "auto")
     assert (model.cql_mode_setting, model.actor_bc_coef_setting, model.ent_coef_setting) == ("auto", "auto", "auto")
@@ -64,6 +67,8 @@ def test_defaults_are_the_documented_ones():
     assert demo.ent_coef_tensor.item() == pytest.approx(0.01) and demo.critic_target is None
     # ... and the paper's online learning rate of its frozen-encoder agent, 5e-5 (the offline phase keeps 3e-4)
     assert demo.online_learning_rate == 5e-5 and demo.online_lr_schedule(1.0) == 5e-5 and demo.lr_schedule(1.0) == 3e-4
+    # ... and the TD targets raised to the Monte Carlo returns to go (``docs/robomimic.md``)
+    assert demo.return_floor is True and demo.replay_buffer.return_floor
     assert (model.demo_paths, model._demo_dataset, model.demo_filter_key, model.demo_key_map) == (None, None, None, None)
     assert (model.offline_gradient_steps, model._offline_steps_done, model.online_learning_rate) == (0, 0, None)
     assert model.online_learning_rate_setting == "auto" and model.online_lr_schedule(1.0) == 3e-4
@@ -210,6 +215,7 @@ def test_policy_kwargs_cannot_set_use_target_network():
             "online_learning_rate must be a number, a schedule, None or 'auto', got 'paper'",
         ),
         (dict(use_target_network="yes"), "use_target_network must be a bool or 'auto', got 'yes'"),
+        (dict(return_floor="on"), "return_floor must be a bool or 'auto', got 'on'"),
         (
             dict(async_learning=True, use_sde=True),
             "async_learning does not support use_sde (the actor's noise would be the learner's)",
@@ -259,6 +265,10 @@ def test_resolve_auto_and_checks_by_hand():
     assert [type(v) for v in values] == [float, float, int, str, float, str]
     assert resolve("auto", 0.5, "auto", "logsumexp", "auto", 0.2, has_demos=True) == (1.0, 0.5, 3, "logsumexp", 1.0, 0.2)
     assert resolve(0.5, "auto", 2, "auto", 0.4, "auto", has_demos=False) == (0.5, 0.0, 2, "margin", 0.4, "auto")
+    # the Monte Carlo floor: on with demos, off without; a bool is kept
+    for given, with_demos, without in (("auto", True, False), (True, True, True), (False, False, False)):
+        assert sq_module._resolve_auto({"return_floor": given}, has_demos=True) == {"return_floor": with_demos}
+        assert sq_module._resolve_auto({"return_floor": given}, has_demos=False) == {"return_floor": without}
     sq_module._check_auto(a="auto", b=0.0, c=1)  # no error
     sq_module._check_coefficients(a=0.0, b=2.0)  # no error
     with pytest.raises(ValueError, match=full("Coefficients must be non-negative, got {'b': -0.1}")):
@@ -268,7 +278,8 @@ def test_resolve_auto_and_checks_by_hand():
 def test_replay_buffer_arguments(recwarn):
     env = ChainEnv(n_states=3)
     own = SimplifiedQ("MlpPolicy", env, gamma=0.7, n_steps=2, replay_buffer_kwargs=dict(demo_ratio=0.3), **TINY)
-    assert own.replay_buffer_kwargs == {"n_steps": 2, "gamma": 0.7, "demo_ratio": 0.3} and own._buffer_takes_n_steps
+    assert own.replay_buffer_kwargs == {"n_steps": 2, "gamma": 0.7, "demo_ratio": 0.3, "return_floor": True}
+    assert own._buffer_takes_n_steps
     # an n_steps of the buffer's own is kept, also when demos arrive later and "auto" resolves to 3
     fixed = SimplifiedQ("MlpPolicy", env, replay_buffer_kwargs=dict(n_steps=2), batch_size=4, **TINY)
     assert not fixed._buffer_takes_n_steps and fixed.replay_buffer.n_steps == 2
@@ -320,7 +331,7 @@ def test_auto_resolution_reports_and_drops_the_target(capsys):
     model.learn_offline(1)
     out = capsys.readouterr().out
     line = "SimplifiedQ: cql_alpha=1.0, ntk_coef=0.2, n_steps=3, cql_mode=margin, actor_bc_coef=1.0, ent_coef=0.01, "
-    assert line + "online_learning_rate=5e-05\n" in out
+    assert line + "online_learning_rate=5e-05, return_floor=True\n" in out
     # the online phase's schedule follows the resolved rate (it was made when the model was set up, without demos)
     assert model.online_lr_schedule(1.0) == 5e-5
     # the learned entropy coefficient of "auto" is dropped for the fixed one of demonstrations

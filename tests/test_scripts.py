@@ -272,6 +272,7 @@ def test_main_job_image_mode_runs_the_frozen_encoder_on_cached_latents(tmp_path)
     config = json.loads((out / "config.json").read_text())
     assert summary["env_id"] == config["env_id"] == "VacuumGrasp-v0" and summary["obs_mode"] == "image"
     assert config["online_learning_rate"] == 5e-5 and config["replay_buffer_class"] == "LatentCacheReplayBuffer"
+    assert config["return_floor"] is True and "return_floor" in config["auto_settings"]
     assert config["cql_mode"] == "margin" and SimplifiedQ.load(out / "model.zip").cql_mode == "margin"
     assert config["mixed_precision"] == summary["mixed_precision"] == {"setting": "auto", "used": "float32"}
     model = SimplifiedQ.load(out / "model.zip")

@@ -294,6 +294,7 @@ def test_auto_settings_follow_the_demonstrations(tmp_path):
     o2o = SimplifiedQ("MlpPolicy", "Pendulum-v1", demos=demos)
     assert (o2o.cql_alpha, o2o.ntk_coef, o2o.n_steps, o2o.replay_buffer.n_steps) == (1.0, 0.2, 3, 3)
     assert not o2o.use_target_network and o2o.critic_target is None and o2o.policy.critic_target is None
+    assert o2o.return_floor and not online.return_floor  # the Monte Carlo floor: with demos only
     # numbers given by the user win either way
     explicit = SimplifiedQ("MlpPolicy", "Pendulum-v1", demos=demos, cql_alpha=0.5, ntk_coef=0.0, n_steps=2)
     assert (explicit.cql_alpha, explicit.ntk_coef, explicit.n_steps, explicit.replay_buffer.n_steps) == (0.5, 0.0, 2, 2)
@@ -305,7 +306,7 @@ def test_auto_settings_follow_the_demonstrations(tmp_path):
     assert (late.cql_alpha, late.ntk_coef, late.n_steps, late.replay_buffer.n_steps) == (1.0, 0.2, 3, 3)
     # ... and drops the target critic: the paper's bootstrap from the online critic
     assert not late.use_target_network and late.critic_target is None and late.policy.critic_target is None
-    assert late.policy_kwargs["use_target_network"] is False
+    assert late.policy_kwargs["use_target_network"] is False and late.return_floor
     offline = SimplifiedQ("MlpPolicy", "Pendulum-v1", batch_size=16, policy_kwargs=dict(net_arch=[8]))
     offline.replay_buffer.add_demos(demos)
     offline.learn_offline(2)  # an offline phase run directly also takes the settings of demos
@@ -314,6 +315,7 @@ def test_auto_settings_follow_the_demonstrations(tmp_path):
     late.save(tmp_path / "late.zip")
     loaded = SimplifiedQ.load(tmp_path / "late.zip")
     assert (loaded.cql_alpha_setting, loaded.cql_alpha, loaded.n_steps) == ("auto", 1.0, 3)
+    assert (loaded.return_floor_setting, loaded.return_floor) == ("auto", True)
     assert loaded.critic_target is None and not loaded.use_target_network
     # an explicit choice is never changed
     kept = SimplifiedQ("MlpPolicy", "Pendulum-v1", use_target_network=True, batch_size=16, policy_kwargs=dict(net_arch=[8]))

@@ -902,3 +902,28 @@ def test_return_floor_needs_a_demo_replay_buffer():
 
     with pytest.raises(ValueError, match="return_floor=True needs a DemoReplayBuffer"):
         make_model(return_floor=True, replay_buffer_class=ReplayBuffer)
+
+
+def test_return_floor_auto_follows_the_demos_and_the_buffer():
+    """
+    ``return_floor="auto"``: on once there are demos (also demos added to the buffer after the model was built, as
+    ``use_target_network="auto"``), off without them, off without complaint where the buffer keeps no returns to go
+    (another buffer class, rewards normalised by ``VecNormalize``); the buffer then samples without the floor.
+    """
+    from stable_baselines3.common.buffers import ReplayBuffer
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    model = make_model()
+    assert model.return_floor_setting == "auto" and model.return_floor is False
+    chain = ChainEnv(n_states=OBS_DIM)
+    model.replay_buffer.add_demos(chain_demos(chain))
+    model.learn(total_timesteps=1)
+    assert model.return_floor is True and model.replay_buffer.return_floor
+    assert "train/return_floor_raised" in model.logger.name_to_value
+    plain = make_model(replay_buffer_class=ReplayBuffer, actor_bc_coef=0.0)
+    assert plain.return_floor is False and "return_floor" not in plain.replay_buffer_kwargs
+    normalised = VecNormalize(DummyVecEnv([lambda: ChainEnv(n_states=OBS_DIM)]), norm_obs=False, norm_reward=True)
+    model = SimplifiedQ("MlpPolicy", normalised, demos=chain_demos(chain), **UPDATE, policy_kwargs=dict(net_arch=[8, 8]))
+    assert model.return_floor is False and not model.replay_buffer.return_floor
+    model.learn(total_timesteps=1)  # samples from the demo store with normalised rewards: no floor, no error
+    assert model.replay_buffer.last_return_floor is None and model.return_floor is False

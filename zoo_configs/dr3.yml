@@ -28,6 +28,7 @@ VacuumGrasp-v0: &vacuum
   cql_alpha: 1.0
   cql_mode: weighted              # the paper's penalty ("auto": the bounded margin form)
   actor_bc_coef: 0.0              # the paper has no BC term ("auto": 1.0 with demos)
+  return_floor: false             # the paper's TD targets ("auto": raised to the Monte Carlo returns with demos)
   ent_coef: auto_1.0              # learned from 1.0 as the released code ("auto": fixed 0.01 with demos)
   tau: 0.005
   dr3_coef: 0.001                 # as the DR3 class (DR3 paper's value for CQL)

@@ -30,6 +30,7 @@ VacuumGrasp-v0: &vacuum
   actor_bc_coef: 0.0              # the paper has no BC term ("auto": 1.0 with demos)
   ent_coef: auto_1.0              # learned from 1.0 as the released code ("auto": fixed 0.01 with demos)
   ntk_coef: 0.2
+  return_floor: false             # the paper's TD targets ("auto": raised to the Monte Carlo returns with demos)
   stats_window_size: 10           # rollout/success_rate and rollout/p_stop_rate over the last 10 episodes
   replay_buffer_class: DictDemoReplayBuffer
   replay_buffer_kwargs: "dict(demo_ratio=0.5, self_imitation=True, augment_offline=True)"
@@ -82,6 +83,7 @@ cpu_scale:
     ent_coef: auto
     cql_mode: auto
     actor_bc_coef: auto
+    return_floor: auto
   # robomimic at CPU scale: the same "auto" settings with demos as the grasp's state mode (docs/robomimic.md: 69% ->
   # 93% on Lift PH after 100 episodes), one update per env step of an episode of at most 400 steps
   RobomimicLift-v0: &robomimic_cpu
@@ -94,6 +96,7 @@ cpu_scale:
     ent_coef: auto
     cql_mode: auto
     actor_bc_coef: auto
+    return_floor: auto
     ntk_coef: auto
   RobomimicCan-v0:
     <<: *robomimic_cpu

@@ -128,7 +128,10 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         where it is known: episodes in the buffer that ended in a termination (a success of robomimic's tasks),
         demos and online episodes alike (not in the paper; the lower bound of Q-Transformer, Chebotar et al. 2023).
         A sparse reward at the end of a long demo then reaches its first states at once instead of through
-        ``T / n_steps`` bootstraps. Needs a ``DemoReplayBuffer`` / ``DictDemoReplayBuffer`` (it keeps the returns)
+        ``T / n_steps`` bootstraps. ``True`` needs a ``DemoReplayBuffer`` / ``DictDemoReplayBuffer`` (it keeps the
+        returns); ``"auto"`` (default): on with demonstrations (``docs/robomimic.md`` has the evidence), off without
+        them, and off with another buffer class or with rewards normalised by ``VecNormalize`` (the stored returns
+        would bound nothing)
     :param actor_bc_coef: Weight of a behaviour-cloning term in the actor loss (not in the paper; 0 disables it;
         ``"auto"``, the default: 1.0 with demonstrations, else 0):
         ``actor_bc_coef * scale * mean ||pi(s) - a||**2`` over the demo-store part of each batch, with ``pi(s)`` the
@@ -214,7 +217,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         use_target_network: bool | str = "auto",
         target_update_interval: int = 1,
         deterministic_backup: bool = True,
-        return_floor: bool = False,
+        return_floor: bool | str = "auto",
         actor_bc_coef: float | str = "auto",
         actor_bc_scale: str = "grad",
         demos: DemoSource = None,
@@ -261,6 +264,8 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         _check_coefficients(cql_weight_lr=cql_weight_lr, cql_margin=cql_margin)
         if offline_gradient_steps < 0:
             raise ValueError(f"offline_gradient_steps must be non-negative, got {offline_gradient_steps}")
+        if return_floor != "auto" and not isinstance(return_floor, (bool, np.bool_)):
+            raise ValueError(f"return_floor must be a bool or 'auto', got {return_floor!r}")
         if use_target_network != "auto" and not isinstance(use_target_network, (bool, np.bool_)):
             raise ValueError(f"use_target_network must be a bool or 'auto', got {use_target_network!r}")
         if async_learning and use_sde:
@@ -312,6 +317,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
             "actor_bc_coef": actor_bc_coef,
             "ent_coef": ent_coef,
             "online_learning_rate": online_learning_rate,
+            "return_floor": return_floor,
         }
         for name, value in given.items():
             setattr(self, f"{name}_setting", value if _init_setup_model else None)
@@ -332,7 +338,6 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         self.use_target_network = (not has_demos) if use_target_network == "auto" else bool(use_target_network)
         self.target_update_interval = target_update_interval
         self.deterministic_backup = deterministic_backup
-        self.return_floor = bool(return_floor)
         self.demo_paths = demo_paths(demos)
         self._demo_dataset = None if self.demo_paths is not None else demos
         self.demo_filter_key = demo_filter_key
@@ -379,15 +384,22 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         if not hasattr(self, "_buffer_takes_n_steps"):  # (a loaded model has it, and n_steps in replay_buffer_kwargs)
             #: The model sets its buffer's n_steps (unless replay_buffer_kwargs does)
             self._buffer_takes_n_steps = "n_steps" not in self.replay_buffer_kwargs
-        if issubclass(self.replay_buffer_class, (DemoReplayBuffer, DictDemoReplayBuffer)):
+        demo_buffer = issubclass(self.replay_buffer_class, (DemoReplayBuffer, DictDemoReplayBuffer))
+        if demo_buffer:
             self.replay_buffer_kwargs = {"n_steps": self.n_steps, "gamma": self.gamma, **self.replay_buffer_kwargs}
-            if self.return_floor:
+        if getattr(self, "return_floor_setting", None) == "auto":
+            # The buffer keeps the returns to go whenever the floor may be used (demos may come after the model is
+            # built); "auto" leaves the floor off where the returns bound nothing: rewards normalised by VecNormalize
+            normalised = self._vec_normalize_env is not None and self._vec_normalize_env.norm_reward
+            if demo_buffer and not normalised:
                 self.replay_buffer_kwargs["return_floor"] = True
         elif self.return_floor:
-            raise ValueError(
-                f"return_floor=True needs a DemoReplayBuffer or DictDemoReplayBuffer (they keep the returns to go), got "
-                f"{self.replay_buffer_class.__name__}"
-            )
+            if not demo_buffer:
+                raise ValueError(
+                    f"return_floor=True needs a DemoReplayBuffer or DictDemoReplayBuffer (they keep the returns to go), "
+                    f"got {self.replay_buffer_class.__name__}"
+                )
+            self.replay_buffer_kwargs["return_floor"] = True
         n_steps, self.n_steps = self.n_steps, 1  # our buffers take n_steps themselves: silence SB3's warning
         try:
             with mixed_precision_resolved(self):
@@ -448,6 +460,8 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
             {name: current[name] if setting is None else setting for name, setting in settings.items()},
             has_demos=self.has_demos(),
         )
+        if settings["return_floor"] == "auto" and not getattr(self.replay_buffer, "return_floor", False):
+            resolved["return_floor"] = False  # the buffer keeps no returns to go (another class, normalised rewards)
         if resolved != current:
             if self.verbose >= 1:
                 print(f"{type(self).__name__}: " + ", ".join(f"{name}={value}" for name, value in resolved.items()))
@@ -859,6 +873,7 @@ AUTO_WITH_DEMOS: dict[str, Any] = {
     "actor_bc_coef": 1.0,
     "ent_coef": 0.01,
     "online_learning_rate": 5e-5,
+    "return_floor": True,
 }
 #: ... and without: online RL from scratch as SAC does it (with its target critic: no CQL penalty, no NTK term, 1-step
 #: returns, no BC term, the entropy coefficient learned from 1.0)
@@ -870,6 +885,7 @@ AUTO_WITHOUT_DEMOS: dict[str, Any] = {
     "actor_bc_coef": 0.0,
     "ent_coef": "auto",
     "online_learning_rate": None,
+    "return_floor": False,
 }
 #: How each setting's value is read (``ent_coef`` stays a string such as ``"auto_0.1"`` or becomes a number)
 _AUTO_TYPES: dict[str, Callable[[Any], Any]] = {
@@ -880,6 +896,7 @@ _AUTO_TYPES: dict[str, Callable[[Any], Any]] = {
     "actor_bc_coef": float,
     "ent_coef": lambda value: value if isinstance(value, str) else float(value),
     "online_learning_rate": lambda value: value,  # a number, a schedule or None (learning_rate)
+    "return_floor": bool,
 }
 
 
