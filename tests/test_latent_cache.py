@@ -305,11 +305,11 @@ def test_queued_steps_survive_errors_and_pickling(extractor, monkeypatch):
     def failing(*args, **kwargs):
         raise RuntimeError("encoder failure")
 
-    monkeypatch.setattr(buffer, "latents", failing)
-    with pytest.raises(RuntimeError, match="encoder failure"):
-        buffer.online_size()
+    with monkeypatch.context() as patch:  # (its own context: conftest's float32 fixture stays in place)
+        patch.setattr(buffer, "latents", failing)
+        with pytest.raises(RuntimeError, match="encoder failure"):
+            buffer.online_size()
     assert len(buffer._queue) == 3  # nothing lost
-    monkeypatch.undo()
     buffer.add(*steps[3])
     restored = pickle.loads(pickle.dumps(buffer))  # the pickle holds the stored steps, no queue
     assert len(restored._queue) == 0 and restored.online_size() == buffer.online_size() == 4

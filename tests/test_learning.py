@@ -86,7 +86,9 @@ def wall_demos(env: ChainEnv):
 
 def q_peak(seed: int, ntk_coef: float, steps: int = 600, every: int = 50) -> float:
     """The largest ``max_q`` seen every ``every`` offline steps, without target network and without CQL."""
-    model = make_model(seed, ntk_coef=ntk_coef, learning_rate=3e-3, cql_alpha=0.0, n_steps=1, use_target_network=False)
+    model = make_model(
+        seed, ntk_coef=ntk_coef, learning_rate=3e-3, cql_alpha=0.0, n_steps=1, use_target_network=False, return_floor=False
+    )
     model.replay_buffer.reset()
     model.replay_buffer.add_demos(wall_demos(ChainEnv(N_STATES, HORIZON)))
     peak = 0.0
@@ -100,7 +102,8 @@ def test_ntk_keeps_q_bounded_without_target_network():
     """
     Offline on a successful demo and a failed one that pushes against the wall (its next state is its state, so
     that the bootstrap at ``a_n = pi(s)`` co-adapts with ``Q(s, a)``), 1-step returns, gamma 0.99, lr 3e-3, no
-    target network, no CQL. Every true Q-value is at most 1.
+    target network, no CQL, no Monte Carlo floor (it also bounds Q here: without the NTK term and with the floor the
+    peaks are 1.12-1.32, seeds 0-2). Every true Q-value is at most 1.
 
     Measured peak of the largest Q over 600 steps, seeds 0-4: without the NTK term 2.37, 2.17, 1.34, 1.78, 1.42
     (it overshoots and oscillates rather than growing without bound on this small task); with ``ntk_coef=0.2``

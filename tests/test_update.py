@@ -168,9 +168,11 @@ def one_update(model, monkeypatch, batch, n_uniform: int = 1, seed: int = 1) -> 
     }
     deterministic_policy(model)
     model._sample = lambda batch_size, offline: batch
-    fixed_uniform(monkeypatch, uniform01)
-    model.train(gradient_steps=1, batch_size=batch.actions.shape[0])
-    monkeypatch.undo()
+    # (a context of its own: undoing the whole monkeypatch would also undo conftest's float32 fixture, and the next
+    # model built in the same test would take bf16 on a CPU that has it natively)
+    with monkeypatch.context() as patch:
+        fixed_uniform(patch, uniform01)
+        model.train(gradient_steps=1, batch_size=batch.actions.shape[0])
     return before
 
 
