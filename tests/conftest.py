@@ -25,14 +25,17 @@ _float32.real = REAL_AUTO_MIXED_PRECISION
 
 
 @pytest.fixture(autouse=True)
-def float32_unless_asked(monkeypatch):
+def float32_unless_asked():
     """
     ``mixed_precision="auto"`` (the models' default) resolves to float32 in the tests, whatever the CPU of the machine
     that runs them: the tests' tolerances and learning thresholds were measured in float32, and the CPU changes from one
     machine to the next. The tests of ``"auto"`` itself restore ``REAL_AUTO_MIXED_PRECISION``; the bf16 path has its own
-    tests (``mixed_precision="bf16"``).
+    tests (``mixed_precision="bf16"``). The patch has a context of its own, so that a test's ``monkeypatch.undo()``
+    cannot lift it.
     """
-    monkeypatch.setattr(performance, "auto_mixed_precision", _float32)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(performance, "auto_mixed_precision", _float32)
+        yield
 
 
 class DictImageEnv(gym.Env):
