@@ -91,7 +91,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--env", default="VacuumGraspState-v0")
     parser.add_argument("--env-kwargs", default="{}", help="JSON keyword arguments of gym.make")
     parser.add_argument(
-        "--demos", default=None, help="Demo file (default demos/<env>_50.hdf5, or <env>_mh_50.hdf5, recorded when missing)"
+        "--demos",
+        default=None,
+        help="Demo file (default demos/<env>_<n>.hdf5, or <env>_mh_<n>.hdf5, with n from --n-demos; recorded when missing)",
+    )
+    parser.add_argument(
+        "--n-demos",
+        type=int,
+        default=50,
+        help="Successful episodes recorded into a missing --demos file (50; robomimic's PH datasets hold 200, MH 300)",
     )
     parser.add_argument(
         "--demo-quality",
@@ -159,9 +167,15 @@ def main(argv: list[str] | None = None) -> None:
     th.set_num_threads(args.threads)
     keep_freed_memory()
     env_kwargs = json.loads(args.env_kwargs)
-    default_demos = f"demos/{args.env}_50.hdf5" if args.demo_quality == "ph" else f"demos/{args.env}_mh_50.hdf5"
+    quality = "" if args.demo_quality == "ph" else "mh_"
     demos = ensure_demos(
-        args.demos or default_demos, args.env, env_kwargs, n=50, seed=args.demo_seed, quality=args.demo_quality, verbose=0
+        args.demos or f"demos/{args.env}_{quality}{args.n_demos}.hdf5",
+        args.env,
+        env_kwargs,
+        n=args.n_demos,
+        seed=args.demo_seed,
+        quality=args.demo_quality,
+        verbose=0,
     )
     env = gym.make(args.env, **env_kwargs)
     env.reset(seed=args.seed)

@@ -325,7 +325,8 @@ def test_study_resumes_from_its_checkpoint_and_reports_best_and_last(tmp_path, s
 
 
 def test_study_records_mh_demos_at_their_own_default_path(tmp_path, sweep_demos, monkeypatch):
-    """--demo-quality mh asks the MH demonstrator for demos/<env>_mh_50.hdf5, so PH and MH demos never mix."""
+    """--demo-quality mh asks the MH demonstrator for demos/<env>_mh_50.hdf5, so PH and MH demos never mix; --n-demos
+    names its own file, so a larger demo set never reuses the 50-demo one."""
     study = load_script("study")
     asked = []
 
@@ -338,9 +339,11 @@ def test_study_records_mh_demos_at_their_own_default_path(tmp_path, sweep_demos,
     common += ["--kwargs", json.dumps({"batch_size": 8}), "--out", str(tmp_path / "records.jsonl")]
     study.main([*common, "--demo-quality", "mh"])
     study.main(common)
+    study.main([*common, "--n-demos", "200"])
     assert asked == [
         ("demos/VacuumGraspState-v0_mh_50.hdf5", "VacuumGraspState-v0", 50, 0, "mh"),
         ("demos/VacuumGraspState-v0_50.hdf5", "VacuumGraspState-v0", 50, 0, "ph"),
+        ("demos/VacuumGraspState-v0_200.hdf5", "VacuumGraspState-v0", 200, 0, "ph"),
     ]
 
 
