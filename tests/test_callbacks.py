@@ -14,6 +14,7 @@ from sb3_simplified_q.common.callbacks import (
     AtomicCheckpointCallback,
     CriticDiagnosticsCallback,
     EpisodeLogCallback,
+    HeldOutEvalCallback,
     ProgressBarCallback,
     latest_checkpoint,
     list_checkpoints,
@@ -306,3 +307,42 @@ def test_kill_and_resume_logs_each_episode_once(tmp_path):
     assert rows[:episodes_at_checkpoint] == before[:episodes_at_checkpoint]
     times = [row["time"] for row in rows]
     assert times == sorted(times) and times[episodes_at_checkpoint] >= times[episodes_at_checkpoint - 1]
+
+
+def test_held_out_eval_keeps_the_best_model_and_a_resumed_run_keeps_its_best(tmp_path, monkeypatch):
+    """best_model_save_path keeps the model of the best evaluation (success, then fewer P-stops), and nothing worse
+    replaces it, also after a restart that reads best.json back."""
+    from sb3_simplified_q.common import evaluation
+
+    results = iter([(0.2, 0.1), (0.5, 0.2), (0.4, 0.0), (0.5, 0.1), (0.5, 0.3), (0.3, 0.0), (0.6, 0.0)])
+
+    def scripted(model, env, n_episodes, seed):
+        success, p_stop = next(results)
+        return {"success_rate": success, "p_stop_rate": p_stop, "mean_return": success}
+
+    monkeypatch.setattr(evaluation, "evaluate_policy_success", scripted)
+    model = SimplifiedQ("MlpPolicy", FlagEnv(), seed=0, **SMALL)
+    model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
+    best_dir = tmp_path / "best"
+    kept = []  # (success, p_stop) of the kept model after each evaluation
+
+    def evaluate(callback, weight):
+        with th.no_grad():  # a mark of which model is saved: the first actor weight
+            next(model.policy.actor.parameters()).view(-1)[0] = weight
+        callback.evaluate()
+        record = json.loads((best_dir / "best.json").read_text())
+        saved = SimplifiedQ.load(best_dir / "best_model.zip")
+        kept.append((record["success_rate"], record["p_stop_rate"], next(saved.policy.actor.parameters()).view(-1)[0].item()))
+
+    callback = HeldOutEvalCallback(FlagEnv(), eval_every=0, n_eval_episodes=1, best_model_save_path=str(best_dir))
+    callback.init_callback(model)
+    for weight in (1.0, 2.0, 3.0, 4.0):
+        evaluate(callback, weight)
+    assert kept == [(0.2, 0.1, 1.0), (0.5, 0.2, 2.0), (0.5, 0.2, 2.0), (0.5, 0.1, 4.0)]
+    restarted = HeldOutEvalCallback(FlagEnv(), eval_every=0, n_eval_episodes=1, best_model_save_path=str(best_dir))
+    restarted.init_callback(model)
+    assert restarted.best_record["success_rate"] == 0.5 and restarted.best_record["p_stop_rate"] == 0.1
+    for weight in (5.0, 6.0, 7.0):
+        evaluate(restarted, weight)
+    assert kept[4:] == [(0.5, 0.1, 4.0), (0.5, 0.1, 4.0), (0.6, 0.0, 7.0)]
+    assert sorted(os.listdir(best_dir)) == ["best.json", "best_model.zip"]  # no temporary file left

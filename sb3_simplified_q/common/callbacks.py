@@ -253,7 +253,11 @@ class HeldOutEvalCallback(BaseCallback):
     Online, every ``eval_every`` finished attempts (checked when a rollout starts, i.e. after the gradient steps that
     followed the last attempt), evaluates the policy with ``evaluate_policy_success`` on held-out seeds and records
     ``eval/success_rate`` and ``eval/p_stop_rate``; with ``max_episodes`` it stops training after that many attempts,
-    so that a run counts attempts as the paper does (a P-stop shortens an attempt).
+    so that a run counts attempts as the paper does (a P-stop shortens an attempt). With ``best_model_save_path`` the
+    model of the best evaluation so far (highest success rate, then lowest P-stop rate) is kept there, as SB3's
+    ``EvalCallback`` does: ``best_model.zip`` and ``best.json`` (its record), each written atomically; a resumed run
+    reads ``best.json`` back, so only a better evaluation replaces the kept model. This is the paper's protocol (the
+    best checkpoint per seed) for a user's run.
 
     :param eval_env: A Gymnasium env (not vectorised) for the evaluations
     :param eval_every: Attempts between two evaluations (0: never during training)
@@ -262,6 +266,7 @@ class HeldOutEvalCallback(BaseCallback):
     :param max_episodes: Stop training after this many attempts (``None``: at ``total_timesteps`` as usual)
     :param on_eval: Called with the record of each evaluation (``episodes``, ``success_rate``, ``p_stop_rate``,
         ``train_success_rate`` and ``train_p_stop_rate`` over the attempts since the last evaluation)
+    :param best_model_save_path: Folder where the model of the best evaluation is kept (``None``: not kept)
     :param verbose: Verbosity level
     """
 
@@ -273,6 +278,7 @@ class HeldOutEvalCallback(BaseCallback):
         seed: int = 1_000_000,
         max_episodes: int | None = None,
         on_eval: Any = None,
+        best_model_save_path: str | None = None,
         verbose: int = 0,
     ):
         super().__init__(verbose)
@@ -284,6 +290,8 @@ class HeldOutEvalCallback(BaseCallback):
         self.successes: list[bool] = []
         self.p_stops: list[bool] = []
         self.history: list[dict[str, Any]] = []
+        self.best_model_save_path = best_model_save_path
+        self.best_record: dict[str, Any] | None = None
         self._last_eval = 0
         self._stop = False
 
@@ -291,6 +299,29 @@ class HeldOutEvalCallback(BaseCallback):
         # a resumed model continues its attempt count
         self.episodes = max(self.episodes, int(getattr(self.model, "_episode_num", 0)))
         self._last_eval = max(self._last_eval, self.episodes - len(self.successes))
+        if self.best_model_save_path is not None:
+            os.makedirs(self.best_model_save_path, exist_ok=True)
+            best = os.path.join(self.best_model_save_path, "best.json")
+            if self.best_record is None and os.path.exists(best):  # a resumed run keeps its best so far
+                with open(best) as file:
+                    self.best_record = json.load(file)
+
+    def _keep_if_best(self, record: dict[str, Any]) -> None:
+        """Keep the model of ``record`` when it beats the best so far (success, then fewer P-stops)."""
+
+        def rank(entry: dict[str, Any]) -> tuple[float, float]:
+            return entry["success_rate"], -entry["p_stop_rate"]
+
+        if self.best_model_save_path is None or (self.best_record is not None and rank(record) <= rank(self.best_record)):
+            return
+        fd, tmp = tempfile.mkstemp(dir=self.best_model_save_path, prefix=".best_model.", suffix=".zip")
+        os.close(fd)
+        self.model.save(tmp)
+        os.replace(tmp, os.path.join(self.best_model_save_path, "best_model.zip"))
+        self.best_record = dict(record)
+        _write_atomic(os.path.join(self.best_model_save_path, "best.json"), json.dumps(self.best_record, indent=2))
+        if self.verbose > 0:
+            print(f"New best model: success {record['success_rate']:.2f} after {record['episodes']} attempts")
 
     def evaluate(self) -> dict[str, Any]:
         """Evaluate the policy now and record the result (also called by the user, e.g. after training)."""
@@ -309,6 +340,7 @@ class HeldOutEvalCallback(BaseCallback):
         }
         self._last_eval = self.episodes
         self.history.append(record)
+        self._keep_if_best(record)
         self.logger.record("eval/success_rate", record["success_rate"])
         self.logger.record("eval/p_stop_rate", record["p_stop_rate"])
         if self.on_eval is not None:
