@@ -346,3 +346,20 @@ def test_held_out_eval_keeps_the_best_model_and_a_resumed_run_keeps_its_best(tmp
         evaluate(restarted, weight)
     assert kept[4:] == [(0.5, 0.1, 4.0), (0.5, 0.1, 4.0), (0.6, 0.0, 7.0)]
     assert sorted(os.listdir(best_dir)) == ["best.json", "best_model.zip"]  # no temporary file left
+
+
+def test_held_out_eval_in_the_offline_phase_keeps_the_best_offline_checkpoint(tmp_path):
+    """offline_eval_every evaluates during learn_offline (records with episodes=0 and their offline step), and with
+    best_model_save_path the kept model is one of those evaluations'."""
+    demos, _ = record_episodes(FlagEnv(), lambda obs: np.zeros(2, dtype=np.float32), 4, only_success=False)
+    model = SimplifiedQ("MlpPolicy", FlagEnv(), demos=demos, seed=0, **SMALL)
+    callback = HeldOutEvalCallback(
+        FlagEnv(), eval_every=0, n_eval_episodes=3, offline_eval_every=4, best_model_save_path=str(tmp_path), verbose=1
+    )
+    model.learn_offline(12, callback=callback)
+    assert [(r["episodes"], r["offline_steps"]) for r in callback.history] == [(0, 4), (0, 8), (0, 12)]
+    best = json.loads((tmp_path / "best.json").read_text())
+    assert best in callback.history and best["success_rate"] == max(r["success_rate"] for r in callback.history)
+    assert SimplifiedQ.load(tmp_path / "best_model.zip")._offline_steps_done == best["offline_steps"]
+    with pytest.raises(ValueError, match="offline_eval_every >= 0"):
+        HeldOutEvalCallback(FlagEnv(), offline_eval_every=-1)

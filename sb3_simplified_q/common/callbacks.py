@@ -253,7 +253,9 @@ class HeldOutEvalCallback(BaseCallback):
     Online, every ``eval_every`` finished attempts (checked when a rollout starts, i.e. after the gradient steps that
     followed the last attempt), evaluates the policy with ``evaluate_policy_success`` on held-out seeds and records
     ``eval/success_rate`` and ``eval/p_stop_rate``; with ``max_episodes`` it stops training after that many attempts,
-    so that a run counts attempts as the paper does (a P-stop shortens an attempt). With ``best_model_save_path`` the
+    so that a run counts attempts as the paper does (a P-stop shortens an attempt). With ``offline_eval_every`` it
+    also evaluates every that many gradient steps of the offline phase (records with ``episodes=0`` and
+    ``offline_steps``). With ``best_model_save_path`` the
     model of the best evaluation so far (highest success rate, then lowest P-stop rate) is kept there, as SB3's
     ``EvalCallback`` does: ``best_model.zip`` and ``best.json`` (its record), each written atomically; a resumed run
     reads ``best.json`` back, so only a better evaluation replaces the kept model. This is the paper's protocol (the
@@ -267,6 +269,7 @@ class HeldOutEvalCallback(BaseCallback):
     :param on_eval: Called with the record of each evaluation (``episodes``, ``success_rate``, ``p_stop_rate``,
         ``train_success_rate`` and ``train_p_stop_rate`` over the attempts since the last evaluation)
     :param best_model_save_path: Folder where the model of the best evaluation is kept (``None``: not kept)
+    :param offline_eval_every: Offline gradient steps between two evaluations (0: none in the offline phase)
     :param verbose: Verbosity level
     """
 
@@ -279,11 +282,16 @@ class HeldOutEvalCallback(BaseCallback):
         max_episodes: int | None = None,
         on_eval: Any = None,
         best_model_save_path: str | None = None,
+        offline_eval_every: int = 0,
         verbose: int = 0,
     ):
         super().__init__(verbose)
-        if eval_every < 0 or n_eval_episodes < 1:
-            raise ValueError(f"Need eval_every >= 0 and n_eval_episodes >= 1, got {eval_every} and {n_eval_episodes}")
+        if eval_every < 0 or n_eval_episodes < 1 or offline_eval_every < 0:
+            raise ValueError(
+                "Need eval_every >= 0, n_eval_episodes >= 1 and offline_eval_every >= 0, got "
+                f"{eval_every}, {n_eval_episodes} and {offline_eval_every}"
+            )
+        self.offline_eval_every = offline_eval_every
         self.eval_env, self.eval_every, self.n_eval_episodes, self.seed = eval_env, eval_every, n_eval_episodes, seed
         self.max_episodes, self.on_eval = max_episodes, on_eval
         self.episodes = 0
@@ -321,7 +329,8 @@ class HeldOutEvalCallback(BaseCallback):
         self.best_record = dict(record)
         _write_atomic(os.path.join(self.best_model_save_path, "best.json"), json.dumps(self.best_record, indent=2))
         if self.verbose > 0:
-            print(f"New best model: success {record['success_rate']:.2f} after {record['episodes']} attempts")
+            when = f"{record['offline_steps']} offline steps and {record['episodes']} attempts"
+            print(f"New best model: success {record['success_rate']:.2f} after {when}")
 
     def evaluate(self) -> dict[str, Any]:
         """Evaluate the policy now and record the result (also called by the user, e.g. after training)."""
@@ -331,6 +340,7 @@ class HeldOutEvalCallback(BaseCallback):
         recent = slice(self._last_eval, None)
         record = {
             "episodes": self.episodes,
+            "offline_steps": int(getattr(self.model, "_offline_steps_done", 0)),
             "n_episodes": self.n_eval_episodes,
             "success_rate": result["success_rate"],
             "p_stop_rate": result["p_stop_rate"],
@@ -359,6 +369,9 @@ class HeldOutEvalCallback(BaseCallback):
         if self._stop:
             return False
         if _in_offline_phase(self):
+            steps = int(getattr(self.model, "_offline_steps_done", 0))
+            if self.offline_eval_every > 0 and steps % self.offline_eval_every == 0:
+                self.evaluate()
             return True
         for done, info in zip(self.locals["dones"], self.locals["infos"]):
             if done:
