@@ -324,7 +324,7 @@ def test_held_out_eval_keeps_the_best_model_and_a_resumed_run_keeps_its_best(tmp
     model = SimplifiedQ("MlpPolicy", FlagEnv(), seed=0, **SMALL)
     model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
     best_dir = tmp_path / "best"
-    kept = []  # (success, p_stop) of the kept model after each evaluation
+    kept = []  # (success, p_stop, marked weight) of the kept model after each evaluation
 
     def evaluate(callback, weight):
         with th.no_grad():  # a mark of which model is saved: the first actor weight
