@@ -58,7 +58,7 @@ BASE_KWARGS: dict[str, Any] = {
     },
 }
 #: Keys of BASE_KWARGS that BC takes
-BC_KEYS = ("learning_rate", "batch_size", "buffer_size")
+BC_KEYS = ("learning_rate", "batch_size", "buffer_size", "bc_target_clip")
 
 
 def _fmt(value: float | None, digits: int = 1) -> str:

@@ -15,6 +15,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from sb3_simplified_q.bc.policies import BCPolicy, CnnBCPolicy, MultiInputBCPolicy
 from sb3_simplified_q.common.offline import DemoSource, OfflinePhaseMixin, demo_paths
 from sb3_simplified_q.common.performance import mixed_precision_resolved, warn_if_emulated_bf16
+from sb3_simplified_q.common.regularizers import behaviour_cloning_loss
 
 SelfBC = TypeVar("SelfBC", bound="BC")
 
@@ -36,6 +37,9 @@ class BC(OfflinePhaseMixin, OffPolicyAlgorithm):
     :param batch_size: Minibatch size for each gradient update
     :param replay_buffer_class: Replay buffer class (default: ``DemoReplayBuffer`` / ``DictDemoReplayBuffer``)
     :param replay_buffer_kwargs: Keyword arguments to pass to the replay buffer on creation
+    :param bc_target_clip: Clip the dataset actions to ``[-bc_target_clip, bc_target_clip]`` as targets
+        (``behaviour_cloning_loss``): a target at the bound of ``[-1, 1]`` drives the squashed action's pre-tanh
+        mean without bound; 1 leaves them as they are
     :param demos: Demonstrations: a robomimic-format HDF5 path, a list of paths or an in-memory ``DemoDataset``
     :param demo_filter_key: Filter key of the HDF5 ``mask`` group to load (e.g. ``"train"``)
     :param demo_key_map: Renames dataset observation keys to the env's keys
@@ -57,6 +61,8 @@ class BC(OfflinePhaseMixin, OffPolicyAlgorithm):
     }
     policy: BCPolicy
     offline_from_online_store: ClassVar[bool] = True
+    # (class default: a model saved before the option existed loads without it)
+    bc_target_clip: float = 1.0
 
     def __init__(
         self,
@@ -67,6 +73,7 @@ class BC(OfflinePhaseMixin, OffPolicyAlgorithm):
         batch_size: int = 512,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
+        bc_target_clip: float = 1.0,
         demos: DemoSource = None,
         demo_filter_key: str | None = None,
         demo_key_map: dict[str, str] | None = None,
@@ -96,6 +103,9 @@ class BC(OfflinePhaseMixin, OffPolicyAlgorithm):
             supported_action_spaces=(spaces.Box,),
             support_multi_env=True,
         )
+        if not 0.0 < bc_target_clip <= 1.0:
+            raise ValueError(f"bc_target_clip must be in (0, 1], got {bc_target_clip}")
+        self.bc_target_clip = bc_target_clip
         self.demo_paths = demo_paths(demos)
         self._demo_dataset = None if self.demo_paths is not None else demos
         self.demo_filter_key = demo_filter_key
@@ -132,7 +142,7 @@ class BC(OfflinePhaseMixin, OffPolicyAlgorithm):
         for _ in range(gradient_steps):
             data = self._sample(batch_size, offline)
             predicted = self.policy.actor(data.observations, deterministic=True)
-            loss = ((predicted - data.actions) ** 2).sum(dim=-1).mean()
+            loss = behaviour_cloning_loss(predicted, data.actions, self.bc_target_clip)
             self.policy.actor.optimizer.zero_grad()
             loss.backward()
             self.policy.actor.optimizer.step()

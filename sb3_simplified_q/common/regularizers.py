@@ -310,3 +310,28 @@ def feature_dot_abs_mean(phi_a: th.Tensor, phi_b: th.Tensor) -> th.Tensor:
     dots = (phi_a @ phi_b.transpose(-1, -2)).abs()
     off_diagonal = 1.0 - th.eye(batch, dtype=dots.dtype, device=dots.device)
     return ((dots * off_diagonal).sum(dim=(-1, -2)) / max(batch * (batch - 1), 1)).mean()
+
+
+def behaviour_cloning_loss(predicted: th.Tensor, actions: th.Tensor, target_clip: float = 1.0) -> th.Tensor:
+    """
+    The behaviour-cloning loss ``mean_i ||pi(s_i) - clip(a_i)||**2`` of squashed actions.
+
+    A target at the bound of ``[-1, 1]`` (a binary gripper command is always one) is reached by a tanh-squashed
+    action only as its pre-tanh mean goes to infinity: the loss's slope there vanishes while Adam keeps its steps
+    at the learning rate's size, so the mean grows without bound and a state whose sign is wrong can no longer be
+    corrected. Clipping the targets to ``[-target_clip, target_clip]`` gives the loss a finite minimum at
+    ``atanh(target_clip)``.
+
+    :param predicted: The deterministic, squashed actions ``pi(s)``, shape (batch, action_dim)
+    :param actions: The dataset actions, scaled to ``[-1, 1]``, same shape
+    :param target_clip: Bound of the targets, in ``(0, 1]`` (1: the actions as they are)
+    :return: The loss, a scalar (0 for an empty batch)
+    """
+    if not 0.0 < target_clip <= 1.0:
+        raise ValueError(f"target_clip must be in (0, 1], got {target_clip}")
+    if predicted.shape != actions.shape:
+        raise ValueError(f"predicted actions have shape {tuple(predicted.shape)}, dataset actions {tuple(actions.shape)}")
+    if predicted.shape[0] == 0:
+        return predicted.sum() * 0.0
+    targets = actions.clamp(-target_clip, target_clip) if target_clip < 1.0 else actions
+    return ((predicted - targets) ** 2).sum(dim=-1).mean()

@@ -27,6 +27,7 @@ from sb3_simplified_q.common.performance import mixed_precision_resolved, warn_i
 from sb3_simplified_q.common.regularizers import (
     CQL_MODES,
     NTK_MODES,
+    behaviour_cloning_loss,
     cql_penalty,
     dr3_penalty,
     feature_dot_abs_mean,
@@ -142,6 +143,9 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         ``"grad"`` the BC term's pull on ``pi(s)``, ``2 * actor_bc_coef * mean||dQ/da|| * (pi(s) - a)``, outweighs the
         critic's wherever ``pi(s)`` is farther than about ``1 / (2 * actor_bc_coef)`` from the demo action, whatever
         the scale of the rewards or of the critic's action slopes
+    :param bc_target_clip: Clip the demo actions to ``[-bc_target_clip, bc_target_clip]`` as the BC term's targets
+        (``behaviour_cloning_loss``): a target at the bound of ``[-1, 1]`` drives the squashed action's pre-tanh
+        mean without bound; 1 leaves them as they are
     :param demos: Demonstrations: a robomimic-format HDF5 path, a list of paths or an in-memory ``DemoDataset``
     :param demo_filter_key: Filter key of the HDF5 ``mask`` group to load (e.g. ``"train"``)
     :param demo_key_map: Renames dataset observation keys to the env's keys (``{"dataset_key": "env_key"}``)
@@ -185,6 +189,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
     critic_target: FeatureCritic | None
     # (class default: a model saved before the option existed loads without it)
     return_floor: bool = False
+    bc_target_clip: float = 1.0
 
     def __init__(
         self,
@@ -220,6 +225,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         return_floor: bool | str = "auto",
         actor_bc_coef: float | str = "auto",
         actor_bc_scale: str = "grad",
+        bc_target_clip: float = 1.0,
         demos: DemoSource = None,
         demo_filter_key: str | None = None,
         demo_key_map: dict[str, str] | None = None,
@@ -257,6 +263,8 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
             raise ValueError(f"cql_n_actions must be at least 1, got {cql_n_actions}")
         if cql_target_gap is not None and cql_alpha != "auto" and float(cql_alpha) <= 0:
             raise ValueError("cql_target_gap needs cql_alpha > 0 (the Lagrange multiplier scales the CQL penalty)")
+        if not 0.0 < bc_target_clip <= 1.0:
+            raise ValueError(f"bc_target_clip must be in (0, 1], got {bc_target_clip}")
         if actor_bc_scale not in BC_SCALES:
             raise ValueError(f"Unknown actor_bc_scale {actor_bc_scale!r}, expected one of {BC_SCALES}")
         if cql_mode == "robomimic" and use_sde:
@@ -331,6 +339,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         self.cql_weight_optimizer: th.optim.Adam | None = None
         # (None while ``load`` builds the model: a save from before ``actor_bc_scale`` existed scaled by mean|Q|)
         self.actor_bc_scale: str | None = actor_bc_scale if _init_setup_model else None
+        self.bc_target_clip = bc_target_clip
         self.ntk_mode = ntk_mode
         self.dr3_coef = dr3_coef
         #: As given (``"auto"`` or a bool); ``use_target_network`` holds the value in use
@@ -688,8 +697,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
                     actor_loss = (ent_coef * log_prob - q_pi).mean()
                     if mode_pi is not None:
                         n_demo = self.replay_buffer.last_demo_count  # type: ignore[attr-defined]
-                        bc_loss = ((mode_pi - data.actions) ** 2)[:n_demo]
-                        bc_loss = bc_loss.sum(dim=-1).mean() if n_demo > 0 else zero
+                        bc_loss = behaviour_cloning_loss(mode_pi[:n_demo], data.actions[:n_demo], self.bc_target_clip)
                         if self.actor_bc_scale == "grad":  # the critic's pull on the actions: mean ||dQ/da||
                             (q_slope,) = th.autograd.grad(q_pi.sum(), actions_pi, retain_graph=True)
                             bc_scale = q_slope.norm(dim=-1).mean()
