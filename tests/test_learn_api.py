@@ -4,6 +4,7 @@ shared by both phases, BC samples the right store, and ``save`` stores what it s
 """
 
 import json
+import math
 import zipfile
 
 import numpy as np
@@ -209,3 +210,43 @@ def test_bc_defaults_and_arguments_reach_the_model(tmp_path):
     assert with_demos.replay_buffer.demo_size() > 0
     with pytest.raises(AssertionError, match="action space"):
         BC("MlpPolicy", "CartPole-v1")
+
+
+@pytest.mark.parametrize("target_clip", [1.0, 0.9])
+def test_bc_target_clip_bounds_the_pre_tanh_mean_at_a_bound_target(target_clip):
+    """Demo actions at the bound +1: unclipped, the pre-tanh mean keeps growing; clipped, it settles at atanh(clip)."""
+    env = ChainEnv(n_states=4)
+    obs = np.stack([env.obs(i) for i in range(env.n_states)])
+    episode = Episode(
+        observations={"obs": obs[:-1]},
+        next_observations={"obs": obs[1:]},
+        actions=np.ones((env.n_states - 1, 1), np.float32),
+        rewards=np.zeros(env.n_states - 1, np.float32),
+        dones=np.eye(env.n_states - 1, dtype=bool)[-1],
+    )
+    model = BC(
+        "MlpPolicy",
+        env,
+        demos=DemoDataset(episodes=[episode]),
+        bc_target_clip=target_clip,
+        learning_rate=1e-2,
+        batch_size=8,
+        seed=0,
+        device="cpu",
+        policy_kwargs=dict(net_arch=[16]),
+    )
+    states = th.as_tensor(obs[:-1])
+    means = []
+    for _ in range(2):
+        model.learn(500)
+        with th.no_grad():
+            means.append(model.policy.actor.get_action_dist_params(states)[0].squeeze(-1))
+    if target_clip < 1.0:  # measured: 1.4713-1.4723 after 500 and 1000 steps
+        assert th.allclose(means[-1], th.full_like(means[-1], math.atanh(target_clip)), atol=0.01)
+        assert th.allclose(means[0], means[1], atol=0.01)
+    else:  # measured: 2.51-2.61 after 250 steps, 2.80-3.45 after 750, still rising
+        assert (means[0] > 2.5).all() and (means[1] > means[0] + 0.05).all()
+    with pytest.raises(ValueError, match="bc_target_clip"):
+        BC("MlpPolicy", env, bc_target_clip=0.0)
+    with pytest.raises(ValueError, match="bc_target_clip"):
+        SimplifiedQ("MlpPolicy", env, bc_target_clip=1.5)

@@ -8,6 +8,7 @@ from sb3_simplified_q.common.regularizers import (
     _rows_of_a_larger_block,
     _scaled_gram_gradient,
     add_off_diagonal_gram_gradient,
+    behaviour_cloning_loss,
     cql_penalty,
     dr3_penalty,
     feature_dot_abs_mean,
@@ -381,3 +382,17 @@ def test_gram_sums_of_a_view_of_rows_equal_those_of_a_copy(start):
     out = th.ones_like(expected_grad)
     assert add_off_diagonal_gram_gradient(saved, grad_sums, out=out) is out  # (the CPU path into out)
     th.testing.assert_close(out, expected_grad + 1)
+
+
+def test_behaviour_cloning_loss_by_hand():
+    predicted = th.tensor([[0.5, 0.0], [-0.2, 0.4]])
+    actions = th.tensor([[1.0, -1.0], [0.0, 0.5]])
+    # unclipped: (0.25 + 1) and (0.04 + 0.01), mean 0.65; clipped at 0.9: (0.16 + 0.81) and 0.05, mean 0.51
+    assert behaviour_cloning_loss(predicted, actions).item() == pytest.approx(0.65)
+    assert behaviour_cloning_loss(predicted, actions, target_clip=0.9).item() == pytest.approx(0.51)
+    assert behaviour_cloning_loss(predicted[:0], actions[:0]).item() == 0.0
+    for bad in (0.0, 1.5):
+        with pytest.raises(ValueError, match="target_clip"):
+            behaviour_cloning_loss(predicted, actions, target_clip=bad)
+    with pytest.raises(ValueError, match="shape"):
+        behaviour_cloning_loss(predicted, actions[:, :1])
