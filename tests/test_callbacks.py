@@ -363,3 +363,15 @@ def test_held_out_eval_in_the_offline_phase_keeps_the_best_offline_checkpoint(tm
     assert SimplifiedQ.load(tmp_path / "best_model.zip")._offline_steps_done == best["offline_steps"]
     with pytest.raises(ValueError, match="offline_eval_every >= 0"):
         HeldOutEvalCallback(FlagEnv(), offline_eval_every=-1)
+
+
+def test_write_text_atomic_keeps_the_old_file_whole_on_a_failed_write(tmp_path):
+    from sb3_simplified_q.common.results import write_text_atomic
+
+    path = tmp_path / "sub" / "best.json"
+    write_text_atomic(str(path), "first\r\n")
+    assert path.read_bytes() == b"first\r\n"  # the folder was made; newlines as given
+    with pytest.raises(TypeError):
+        write_text_atomic(str(path), None)  # fails while writing
+    assert path.read_text() == "first\r\n"
+    assert sorted(p.name for p in path.parent.iterdir()) == ["best.json"]  # no temporary file left behind

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import glob
+import io
 import json
 import os
 import shutil
@@ -26,6 +27,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from tqdm.auto import tqdm
 
 from sb3_simplified_q.common.diagnostics import critic_diagnostics, policy_diagnostics, sample_state_actions
+from sb3_simplified_q.common.results import write_text_atomic
 
 #: Columns of the episode log written by ``EpisodeLogCallback``
 EPISODE_LOG_FIELDS = ("episode", "timesteps", "success", "p_stop", "return", "length", "time")
@@ -162,14 +164,11 @@ class EpisodeLogCallback(BaseCallback):
 
 def _write_episode_log(path: str, rows: list[dict[str, Any]]) -> None:
     """Rewrite an episode log atomically with ``rows``."""
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), prefix=f".{os.path.basename(path)}.")
-    with os.fdopen(fd, "w", newline="") as file:
-        writer = csv.DictWriter(file, fieldnames=EPISODE_LOG_FIELDS)
-        writer.writeheader()
-        writer.writerows(rows)
-        file.flush()
-        os.fsync(file.fileno())
-    os.replace(tmp, path)
+    text = io.StringIO(newline="")
+    writer = csv.DictWriter(text, fieldnames=EPISODE_LOG_FIELDS)
+    writer.writeheader()
+    writer.writerows(rows)
+    write_text_atomic(path, text.getvalue())
 
 
 def read_episode_log(path: str) -> list[dict[str, Any]]:
@@ -327,7 +326,7 @@ class HeldOutEvalCallback(BaseCallback):
         self.model.save(tmp)
         os.replace(tmp, os.path.join(self.best_model_save_path, "best_model.zip"))
         self.best_record = dict(record)
-        _write_atomic(os.path.join(self.best_model_save_path, "best.json"), json.dumps(self.best_record, indent=2))
+        write_text_atomic(os.path.join(self.best_model_save_path, "best.json"), json.dumps(self.best_record, indent=2))
         if self.verbose > 0:
             when = f"{record['offline_steps']} offline steps and {record['episodes']} attempts"
             print(f"New best model: success {record['success_rate']:.2f} after {when}")
@@ -379,15 +378,6 @@ class HeldOutEvalCallback(BaseCallback):
                 self.successes.append(bool(info.get("is_success", False)))
                 self.p_stops.append(bool(info.get("p_stop", False)))
         return True
-
-
-def _write_atomic(path: str, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), prefix=f".{os.path.basename(path)}.")
-    with os.fdopen(fd, "w") as file:
-        file.write(text)
-        file.flush()
-        os.fsync(file.fileno())
-    os.replace(tmp, path)
 
 
 class AtomicCheckpointCallback(BaseCallback):
@@ -488,7 +478,7 @@ class AtomicCheckpointCallback(BaseCallback):
         if os.path.exists(final):  # the same steps saved again: swap the whole folder
             shutil.rmtree(final)
         os.replace(tmp, final)
-        _write_atomic(os.path.join(self.save_path, LATEST), name)
+        write_text_atomic(os.path.join(self.save_path, LATEST), name)
         self._last_saved = steps
         self._prune()
         if self.verbose >= 1:

@@ -36,13 +36,27 @@ TABLE_FIELDS = (
 _NUMERIC = {"seed": int, "success_rate": float, "p_stop_rate": float, "mean_return": float, "eval_episodes": int}
 
 
-def _atomic_text(path: str, text: str) -> None:
+def write_text_atomic(path: str, text: str) -> None:
+    """
+    Write ``text`` to ``path`` so that the file on disk is always whole: a temporary file beside it, flushed to the
+    disk, renamed into place (the folder is created when missing).
+
+    :param path: The file
+    :param text: Its new content (newlines written as they are)
+    """
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{os.path.basename(path)}.")
-    with os.fdopen(fd, "w", newline="") as file:
-        file.write(text)
-    os.replace(tmp, path)
+    try:
+        with os.fdopen(fd, "w", newline="") as file:
+            file.write(text)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
 
 
 def write_summary(run_dir: str, summary: dict[str, Any]) -> str:
@@ -54,7 +68,7 @@ def write_summary(run_dir: str, summary: dict[str, Any]) -> str:
     :return: The file
     """
     path = os.path.join(run_dir, SUMMARY)
-    _atomic_text(path, json.dumps(summary, indent=2, default=str))
+    write_text_atomic(path, json.dumps(summary, indent=2, default=str))
     return path
 
 
@@ -72,8 +86,8 @@ def write_table(rows: list[dict[str, Any]], out_dir: str) -> tuple[str, str]:
     writer.writeheader()
     for row in rows:
         writer.writerow({key: json.dumps(value) if isinstance(value, dict) else value for key, value in row.items()})
-    _atomic_text(csv_path, buffer.getvalue())
-    _atomic_text(json_path, json.dumps(rows, indent=2, default=str))
+    write_text_atomic(csv_path, buffer.getvalue())
+    write_text_atomic(json_path, json.dumps(rows, indent=2, default=str))
     return csv_path, json_path
 
 
