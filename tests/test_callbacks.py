@@ -373,5 +373,5 @@ def test_write_text_atomic_keeps_the_old_file_whole_on_a_failed_write(tmp_path):
     assert path.read_bytes() == b"first\r\n"  # the folder was made; newlines as given
     with pytest.raises(TypeError):
         write_text_atomic(str(path), None)  # fails while writing
-    assert path.read_text() == "first\r\n"
+    assert path.read_bytes() == b"first\r\n"
     assert sorted(p.name for p in path.parent.iterdir()) == ["best.json"]  # no temporary file left behind
