@@ -81,6 +81,13 @@ ENVS: dict[str, tuple[str, dict[str, Any]]] = {
 }
 #: The image agent's encoder: the shipped HILP encoder (sb3_simplified_q/encoders/)
 DEFAULT_ENCODER = "shipped:hilp_vacuum_grasp"
+#: ``--encoder e2e``: the paper's end-to-end agent instead, one encoder each for actor and critic (the shipped
+#: encoder's architecture at half its channels, trained from scratch by their losses), no latent cache, and the paper's
+#: online learning rate for it (3e-4, its offline rate). Half the channels: one E2E update at the shipped width costs
+#: about 65 times the frozen one on one CPU thread (docs/results.md)
+E2E = "e2e"
+E2E_CHANNELS = (8, 16, 32)
+E2E_HYPERPARAMS: dict[str, Any] = {"replay_buffer_class": None, "online_learning_rate": 3e-4}
 #: CPU-scale hyperparameters of Simplified Q shared by both modes (the paper's are in zoo_configs/simplified_q.yml).
 #: The rest are the class's "auto" settings with demonstrations (``AUTO_WITH_DEMOS``): CQL 1.0 in its margin form, NTK
 #: beta 0.2, 3-step returns, a BC term in the actor (1.0, scaled by the critic's action slope), a fixed entropy
@@ -118,16 +125,19 @@ def hyperparameters(
 
     :param obs_mode: ``"state"`` or ``"image"``
     :param async_learning: Whether acting and learning run at the same time
-    :param encoder: The image mode's frozen encoder (a checkpoint, or ``"shipped:<name>"``)
+    :param encoder: The image mode's frozen encoder (a checkpoint, or ``"shipped:<name>"``), or ``"e2e"``: an encoder
+        trained end to end
     :param overrides: Settings over those (``--kwargs``; not ``policy_kwargs``)
     """
     if overrides and "policy_kwargs" in overrides:
         raise ValueError("--kwargs sets the algorithm's settings; the networks are the mode's (policy_kwargs is not taken)")
+    e2e = obs_mode == "image" and encoder == E2E
     kwargs = {**CPU_HYPERPARAMS, **MODE_HYPERPARAMS[obs_mode], **(ASYNC_HYPERPARAMS if async_learning else {})}
-    kwargs.update(overrides or {})
-    if obs_mode == "image":  # the study's MLP widths on the frozen encoder's latent
+    kwargs.update({**(E2E_HYPERPARAMS if e2e else {}), **(overrides or {})})
+    if obs_mode == "image":  # the study's MLP widths on the encoder's latent
         arch = CPU_HYPERPARAMS["policy_kwargs"]["net_arch"]
-        image = image_policy_kwargs("frozen", encoder, actor_arch=tuple(arch["pi"]), critic_arch=tuple(arch["qf"]))
+        mode, checkpoint, extra = ("e2e", None, {"channels": E2E_CHANNELS}) if e2e else ("frozen", encoder, {})
+        image = image_policy_kwargs(mode, checkpoint, actor_arch=tuple(arch["pi"]), critic_arch=tuple(arch["qf"]), **extra)
         kwargs["policy_kwargs"] = {**kwargs["policy_kwargs"], **image}
     return kwargs
 
@@ -137,7 +147,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--out", default="results/main_job", help="Results folder")
     parser.add_argument("--obs-mode", default="image", choices=sorted(ENVS), help="Wrist images or privileged state")
     parser.add_argument(
-        "--encoder", default=DEFAULT_ENCODER, help="Image mode: the frozen encoder (a checkpoint, or shipped:<name>)"
+        "--encoder",
+        default=DEFAULT_ENCODER,
+        help=f"Image mode: the frozen encoder (a checkpoint, or shipped:<name>), or {E2E!r}: one trained end to end",
     )
     parser.add_argument(
         "--demos",

@@ -376,3 +376,20 @@ def test_robomimic_study_commands_and_finished_runs(tmp_path):
     assert floor[floor.index("--name") + 1] == "rm-sq-floor-20k"
     assert json.loads(floor[floor.index("--kwargs") + 1]) == {**driver.CONFIGS["sq"][1], "return_floor": True}
     assert floor[floor.index("--checkpoint") + 1] == os.path.join("ck", "sq-floor-RobomimicCan-v0-0")
+
+
+def test_main_job_e2e_encoder_trains_one_encoder_each_without_the_latent_cache():
+    """``--encoder e2e``: the paper's end-to-end agent at the CPU's width (no checkpoint, no cache, online lr 3e-4)."""
+    main_job = load_script("main_job")
+    kwargs = main_job.hyperparameters("image", encoder="e2e")
+    extractor = kwargs["policy_kwargs"]["features_extractor_kwargs"]
+    assert extractor == {"encoder_mode": "e2e", "channels": main_job.E2E_CHANNELS}
+    assert kwargs["policy_kwargs"]["share_features_extractor"] is False
+    assert kwargs["replay_buffer_class"] is None and kwargs["online_learning_rate"] == 3e-4
+    frozen = main_job.hyperparameters("image")
+    assert frozen["policy_kwargs"]["features_extractor_kwargs"]["encoder_mode"] == "frozen"
+    assert "online_learning_rate" not in frozen  # the class's "auto": 5e-5 with demos
+    model = SimplifiedQ("MultiInputPolicy", gym.make("VacuumGrasp-v0", obs_mode="image"), device="cpu", **kwargs)
+    actor_encoder = model.policy.actor.features_extractor
+    assert actor_encoder.encoder_mode == "e2e" and actor_encoder is not model.policy.critic.features_extractor
+    assert any(p.requires_grad for p in actor_encoder.parameters())
