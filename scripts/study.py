@@ -144,9 +144,9 @@ def build_model(args: argparse.Namespace, env: gym.Env, demos: str) -> Any:
     kwargs = {**base, **overrides}
     if "policy_kwargs" in overrides:
         kwargs["policy_kwargs"] = {**base["policy_kwargs"], **overrides["policy_kwargs"]}
-    for key in ("activation_fn", "critic_activation_fn"):
-        if isinstance(kwargs["policy_kwargs"].get(key), str):
-            kwargs["policy_kwargs"][key] = getattr(nn, kwargs["policy_kwargs"][key])
+    for key, module in (("activation_fn", nn), ("critic_activation_fn", nn), ("optimizer_class", th.optim)):
+        if isinstance(kwargs["policy_kwargs"].get(key), str):  # a name in the JSON: "Tanh", "AdamW"
+            kwargs["policy_kwargs"][key] = getattr(module, kwargs["policy_kwargs"][key])
     if isinstance(kwargs.get("train_freq"), list):
         kwargs["train_freq"] = tuple(kwargs["train_freq"])
     if args.encoder is not None:  # the paper's image agent: frozen encoder, latent cache, the study's MLP widths

@@ -10,6 +10,7 @@ import gymnasium as gym
 import minari
 import numpy as np
 import pytest
+import torch as th
 
 from sb3_simplified_q import SimplifiedQ
 from sb3_simplified_q.common.callbacks import EPISODE_LOG_FIELDS
@@ -393,3 +394,15 @@ def test_main_job_e2e_encoder_trains_one_encoder_each_without_the_latent_cache()
     actor_encoder = model.policy.actor.features_extractor
     assert actor_encoder.encoder_mode == "e2e" and actor_encoder is not model.policy.critic.features_extractor
     assert any(p.requires_grad for p in actor_encoder.parameters())
+
+
+def test_study_build_model_resolves_class_names_in_the_json(sweep_demos):
+    """--kwargs is JSON: activation and optimizer classes are given by name (th.nn's, th.optim's)."""
+    study = load_script("study")
+    env = gym.make("VacuumGraspState-v0")
+    policy_kwargs = {"activation_fn": "ReLU", "optimizer_class": "AdamW", "optimizer_kwargs": {"weight_decay": 0.1}}
+    args = study.parse_args(["--name", "t", "--algo", "bc", "--kwargs", json.dumps({"policy_kwargs": policy_kwargs})])
+    model = study.build_model(args, env, sweep_demos)
+    optimizer = model.policy.actor.optimizer
+    assert isinstance(optimizer, th.optim.AdamW) and optimizer.param_groups[0]["weight_decay"] == 0.1
+    assert any(isinstance(layer, th.nn.ReLU) for layer in model.policy.actor.latent_pi)
