@@ -98,7 +98,13 @@ cpu_scale:
     actor_bc_coef: auto
     return_floor: auto
     ntk_coef: auto
+  # Can needs more precise actions than Lift: a 256x256 actor at lr 1e-4 (robomimic's BC rate) for 80K offline steps
+  # (docs/robomimic.md: seed 0 92% at 80K against 50% at 3e-4; every learner's success falls after its peak, so keep
+  # the best checkpoint with HeldOutEvalCallback(best_model_save_path=..., offline_eval_every=10000))
   RobomimicCan-v0:
     <<: *robomimic_cpu
+    learning_rate: !!float 1e-4
+    offline_gradient_steps: 80000
+    policy_kwargs: "dict(net_arch=dict(pi=[256, 256], qf=[256, 256]), activation_fn=nn.Tanh, critic_activation_fn=nn.ReLU)"
   RobomimicSquare-v0:
     <<: *robomimic_cpu
