@@ -15,7 +15,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from sb3_simplified_q.bc.policies import BCPolicy, CnnBCPolicy, MultiInputBCPolicy
 from sb3_simplified_q.common.offline import DemoSource, OfflinePhaseMixin, demo_paths
 from sb3_simplified_q.common.performance import mixed_precision_resolved, warn_if_emulated_bf16
-from sb3_simplified_q.common.regularizers import behaviour_cloning_loss
+from sb3_simplified_q.common.regularizers import behaviour_cloning_loss, check_target_clip
 
 SelfBC = TypeVar("SelfBC", bound="BC")
 
@@ -103,8 +103,7 @@ class BC(OfflinePhaseMixin, OffPolicyAlgorithm):
             supported_action_spaces=(spaces.Box,),
             support_multi_env=True,
         )
-        if not 0.0 < bc_target_clip <= 1.0:
-            raise ValueError(f"bc_target_clip must be in (0, 1], got {bc_target_clip}")
+        check_target_clip(bc_target_clip, "bc_target_clip")
         self.bc_target_clip = bc_target_clip
         self.demo_paths = demo_paths(demos)
         self._demo_dataset = None if self.demo_paths is not None else demos

@@ -312,6 +312,17 @@ def feature_dot_abs_mean(phi_a: th.Tensor, phi_b: th.Tensor) -> th.Tensor:
     return ((dots * off_diagonal).sum(dim=(-1, -2)) / max(batch * (batch - 1), 1)).mean()
 
 
+def check_target_clip(target_clip: float, name: str = "target_clip") -> None:
+    """
+    Check a bound of behaviour-cloning targets (``behaviour_cloning_loss``).
+
+    :param target_clip: The bound, which must lie in ``(0, 1]``
+    :param name: The argument's name in the error
+    """
+    if not 0.0 < target_clip <= 1.0:
+        raise ValueError(f"{name} must be in (0, 1], got {target_clip}")
+
+
 def behaviour_cloning_loss(predicted: th.Tensor, actions: th.Tensor, target_clip: float = 1.0) -> th.Tensor:
     """
     The behaviour-cloning loss ``mean_i ||pi(s_i) - clip(a_i)||**2`` of squashed actions.
@@ -327,8 +338,7 @@ def behaviour_cloning_loss(predicted: th.Tensor, actions: th.Tensor, target_clip
     :param target_clip: Bound of the targets, in ``(0, 1]`` (1: the actions as they are)
     :return: The loss, a scalar (0 for an empty batch)
     """
-    if not 0.0 < target_clip <= 1.0:
-        raise ValueError(f"target_clip must be in (0, 1], got {target_clip}")
+    check_target_clip(target_clip)
     if predicted.shape != actions.shape:
         raise ValueError(f"predicted actions have shape {tuple(predicted.shape)}, dataset actions {tuple(actions.shape)}")
     if predicted.shape[0] == 0:

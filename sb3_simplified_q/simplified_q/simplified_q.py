@@ -28,6 +28,7 @@ from sb3_simplified_q.common.regularizers import (
     CQL_MODES,
     NTK_MODES,
     behaviour_cloning_loss,
+    check_target_clip,
     cql_penalty,
     dr3_penalty,
     feature_dot_abs_mean,
@@ -263,8 +264,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
             raise ValueError(f"cql_n_actions must be at least 1, got {cql_n_actions}")
         if cql_target_gap is not None and cql_alpha != "auto" and float(cql_alpha) <= 0:
             raise ValueError("cql_target_gap needs cql_alpha > 0 (the Lagrange multiplier scales the CQL penalty)")
-        if not 0.0 < bc_target_clip <= 1.0:
-            raise ValueError(f"bc_target_clip must be in (0, 1], got {bc_target_clip}")
+        check_target_clip(bc_target_clip, "bc_target_clip")
         if actor_bc_scale not in BC_SCALES:
             raise ValueError(f"Unknown actor_bc_scale {actor_bc_scale!r}, expected one of {BC_SCALES}")
         if cql_mode == "robomimic" and use_sde:
