@@ -109,8 +109,10 @@ CPU_HYPERPARAMS: dict[str, Any] = {
 }
 #: Per-mode changes: the image agent's frozen encoder and its latent cache
 MODE_HYPERPARAMS: dict[str, dict[str, Any]] = {"state": {}, "image": {"replay_buffer_class": LatentCacheReplayBuffer}}
-#: Per-mode defaults of the phases (offline gradient steps, online attempts)
-MODE_PHASES: dict[str, tuple[int, int]] = {"state": (5000, 200), "image": (5000, 200)}
+#: Per-mode defaults of the phases (offline gradient steps, online attempts). The image agent keeps improving past
+#: 200 attempts (69% / 9% P-stop at 200, 71% / 4% at 400, 79% / 3% at 600 over 3 seeds, docs/results.md); 400 is the
+#: most that keeps the whole ``make run`` within 20 minutes on a 2-core CPU with native bf16
+MODE_PHASES: dict[str, tuple[int, int]] = {"state": (5000, 200), "image": (5000, 400)}
 
 
 #: With --async-learning: one update per env step at most, each attempt at most one attempt behind that schedule
@@ -164,9 +166,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("--n-demos", type=int, default=50, help="Number of demos to record when the file is missing")
     parser.add_argument("--offline-steps", type=int, default=None, help="Offline gradient steps (5000)")
-    parser.add_argument("--episodes", type=int, default=None, help="Online attempts of 60 steps at most (200)")
+    parser.add_argument(
+        "--episodes", type=int, default=None, help="Online attempts of 60 steps at most (image 400, state 200)"
+    )
     parser.add_argument("--eval-episodes", type=int, default=50, help="Attempts of each held-out evaluation")
-    parser.add_argument("--eval-every", type=int, default=50, help="Online attempts between two evaluations (0: none)")
+    parser.add_argument("--eval-every", type=int, default=100, help="Online attempts between two evaluations (0: none)")
     parser.add_argument("--seed", type=int, default=0, help="Seed of the run")
     parser.add_argument("--diag-freq", type=int, default=250, help="Training steps between two diag/ measurements")
     parser.add_argument("--checkpoint-freq", type=int, default=600, help="Training steps between two checkpoints")

@@ -135,7 +135,19 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="Folder of an atomic checkpoint of the offline phase, written after every offline evaluation; a run "
         "started again with the same folder resumes after the last evaluation it recorded",
     )
-    return parser.parse_args(argv)
+    parser.add_argument(
+        "--init-from",
+        default=None,
+        help="Start from the newest checkpoint in another run's --checkpoint folder (read, never written): its offline "
+        "steps count as this run's, and it is evaluated again as this run's first offline point (offline to online "
+        "from a finished offline run)",
+    )
+    args = parser.parse_args(argv)
+    if args.init_from is not None and args.checkpoint is not None:
+        parser.error("--init-from starts a run from another run's checkpoint; --checkpoint resumes this one: give one")
+    if args.init_from is not None and json.loads(args.kwargs):
+        parser.error("--init-from runs the checkpoint's own settings; --kwargs cannot change them")
+    return args
 
 
 def build_model(args: argparse.Namespace, env: gym.Env, demos: str) -> Any:
@@ -181,7 +193,10 @@ def main(argv: list[str] | None = None) -> None:
     env.reset(seed=args.seed)
     eval_env = gym.make(args.env, **env_kwargs)
     resumed = args.checkpoint is not None and bool(list_checkpoints(args.checkpoint))
-    model = resume_from(args.checkpoint, env=env) if resumed else build_model(args, env, demos)
+    if args.init_from is not None:
+        model = resume_from(args.init_from, env=env)
+    else:
+        model = resume_from(args.checkpoint, env=env) if resumed else build_model(args, env, demos)
     model.set_logger(configure(None, []))
     checkpointer = None
     if args.checkpoint is not None:  # saved by hand after each offline evaluation, the newest one kept
@@ -202,6 +217,7 @@ def main(argv: list[str] | None = None) -> None:
             model,
             wall_s=round(time.time() - start, 1),
             kwargs=args.kwargs,
+            **({"init_from": args.init_from} if args.init_from else {}),
         )
         append_record(args.out, record)
         extra = "" if record["train_success"] is None else f" train_success={record['train_success']:.2f}"
@@ -215,9 +231,12 @@ def main(argv: list[str] | None = None) -> None:
         )
 
     evals = sorted(set(args.offline_evals or [args.offline_steps]))
-    done = model._offline_steps_done if resumed else 0  # (a resumed run's earlier evaluations are in --out)
-    if resumed:
-        print(f"[study] {args.name} seed={args.seed} resumed from {args.checkpoint} at offline={done}", flush=True)
+    done = model._offline_steps_done if resumed or args.init_from else 0  # (a resumed run's earlier evaluations: --out)
+    if resumed or args.init_from:
+        how, source = ("started", args.init_from) if args.init_from else ("resumed", args.checkpoint)
+        print(f"[study] {args.name} seed={args.seed} {how} from {source} at offline={done}", flush=True)
+    if args.init_from is not None and max(evals) < done:
+        raise SystemExit(f"--init-from: the checkpoint has {done} offline steps, past --offline-steps / --offline-evals")
     callback = HeldOutEvalCallback(
         eval_env,
         eval_every=args.eval_every,
@@ -228,7 +247,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     callback.init_callback(model)
     for step in evals:
-        if step <= done and resumed:
+        if step < done or (step == done and resumed):  # (--init-from: its checkpoint's own point evaluated again)
             continue
         if step > done:
             model.learn_offline(step - done) if args.algo != "bc" else model.learn(step - done)

@@ -325,6 +325,32 @@ def test_study_resumes_from_its_checkpoint_and_reports_best_and_last(tmp_path, s
     assert len(best) == 1 and best[0].startswith("[best] t VacuumGraspState-v0 seeds=[0] evaluations at [10, 20, 30]")
 
 
+def test_study_init_from_runs_online_from_another_runs_checkpoint(tmp_path, sweep_demos, capsys):
+    """--init-from starts an offline-to-online run from a finished offline run's checkpoint: the checkpoint is evaluated
+    again as the new run's offline point (the same policy on the same seeds, so the same figures), the online phase
+    follows, and the source folder is never written."""
+    study = load_script("study")
+    source, offline_records, o2o_records = tmp_path / "offline_ckpt", tmp_path / "offline.jsonl", tmp_path / "o2o.jsonl"
+    common = ["--demos", sweep_demos, "--eval-episodes", "2", "--offline-steps", "20"]
+    study.main(["--name", "off", *common, "--episodes", "0", "--out", str(offline_records), "--checkpoint", str(source)])
+    snapshot = {path: path.stat().st_mtime_ns for path in source.rglob("*")}
+    capsys.readouterr()
+    online = ["--episodes", "2", "--eval-every", "1", "--out", str(o2o_records), "--init-from", str(source)]
+    study.main(["--name", "o2o", *common, *online])
+    assert "o2o seed=0 started from" in capsys.readouterr().out
+    (offline,) = [json.loads(line) for line in offline_records.read_text().splitlines()]
+    lines = [json.loads(line) for line in o2o_records.read_text().splitlines()]
+    assert (lines[0]["phase"], lines[0]["offline_steps"]) == ("offline", 20)
+    assert lines[0]["success"] == offline["success"] and lines[0]["mean_return"] == offline["mean_return"]
+    assert lines[0]["init_from"] == str(source)
+    assert {line["phase"] for line in lines[1:]} == {"online"} and lines[-1]["attempts"] == 2
+    assert {path: path.stat().st_mtime_ns for path in source.rglob("*")} == snapshot
+    with pytest.raises(SystemExit):  # the checkpoint's own settings run: --kwargs cannot change them
+        study.parse_args(["--name", "x", "--init-from", str(source), "--kwargs", json.dumps({"batch_size": 8})])
+    with pytest.raises(SystemExit):
+        study.parse_args(["--name", "x", "--init-from", str(source), "--checkpoint", str(tmp_path / "other")])
+
+
 def test_study_records_mh_demos_at_their_own_default_path(tmp_path, sweep_demos, monkeypatch):
     """--demo-quality mh asks the MH demonstrator for demos/<env>_mh_50.hdf5, so PH and MH demos never mix; --n-demos
     names its own file, so a larger demo set never reuses the 50-demo one."""
