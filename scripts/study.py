@@ -57,6 +57,8 @@ BASE_KWARGS: dict[str, Any] = {
         "critic_activation_fn": nn.ReLU,
     },
 }
+#: The settings --kwargs may change on a model started with --init-from: those of its online phase
+ONLINE_KEYS = ("online_learning_rate", "gradient_steps")
 #: Keys of BASE_KWARGS that BC takes
 BC_KEYS = ("learning_rate", "batch_size", "buffer_size", "bc_target_clip")
 
@@ -145,9 +147,22 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if args.init_from is not None and args.checkpoint is not None:
         parser.error("--init-from starts a run from another run's checkpoint; --checkpoint resumes this one: give one")
-    if args.init_from is not None and json.loads(args.kwargs):
-        parser.error("--init-from runs the checkpoint's own settings; --kwargs cannot change them")
+    if args.init_from is not None and set(json.loads(args.kwargs)) - set(ONLINE_KEYS):
+        parser.error(f"--init-from runs the checkpoint's own settings; --kwargs may set only {', '.join(ONLINE_KEYS)}")
     return args
+
+
+def set_online_settings(model: Any, settings: dict[str, Any]) -> None:
+    """
+    Change the online phase's settings of a loaded model (``--init-from``).
+
+    :param model: The model
+    :param settings: Entries of ``ONLINE_KEYS``
+    """
+    for key, value in settings.items():
+        setattr(model, key, value)
+    if "online_learning_rate" in settings:
+        model._setup_online_lr_schedule()
 
 
 def build_model(args: argparse.Namespace, env: gym.Env, demos: str) -> Any:
@@ -195,6 +210,7 @@ def main(argv: list[str] | None = None) -> None:
     resumed = args.checkpoint is not None and bool(list_checkpoints(args.checkpoint))
     if args.init_from is not None:
         model = resume_from(args.init_from, env=env)
+        set_online_settings(model, json.loads(args.kwargs))
     else:
         model = resume_from(args.checkpoint, env=env) if resumed else build_model(args, env, demos)
     model.set_logger(configure(None, []))

@@ -336,7 +336,8 @@ def test_study_init_from_runs_online_from_another_runs_checkpoint(tmp_path, swee
     snapshot = {path: path.stat().st_mtime_ns for path in source.rglob("*")}
     capsys.readouterr()
     online = ["--episodes", "2", "--eval-every", "1", "--out", str(o2o_records), "--init-from", str(source)]
-    study.main(["--name", "o2o", *common, *online])
+    settings = {"online_learning_rate": 5e-5, "gradient_steps": -1}  # the online phase's settings may change
+    study.main(["--name", "o2o", *common, *online, "--kwargs", json.dumps(settings)])
     assert "o2o seed=0 started from" in capsys.readouterr().out
     (offline,) = [json.loads(line) for line in offline_records.read_text().splitlines()]
     lines = [json.loads(line) for line in o2o_records.read_text().splitlines()]
@@ -345,7 +346,11 @@ def test_study_init_from_runs_online_from_another_runs_checkpoint(tmp_path, swee
     assert lines[0]["init_from"] == str(source)
     assert {line["phase"] for line in lines[1:]} == {"online"} and lines[-1]["attempts"] == 2
     assert {path: path.stat().st_mtime_ns for path in source.rglob("*")} == snapshot
-    with pytest.raises(SystemExit):  # the checkpoint's own settings run: --kwargs cannot change them
+    assert json.loads(lines[-1]["kwargs"]) == settings
+    model = load_script("study").resume_from(str(source))
+    load_script("study").set_online_settings(model, settings)
+    assert model.gradient_steps == -1 and model.online_lr_schedule(1.0) == pytest.approx(5e-5)
+    with pytest.raises(SystemExit):  # the checkpoint's own settings run: --kwargs cannot change the others
         study.parse_args(["--name", "x", "--init-from", str(source), "--kwargs", json.dumps({"batch_size": 8})])
     with pytest.raises(SystemExit):
         study.parse_args(["--name", "x", "--init-from", str(source), "--checkpoint", str(tmp_path / "other")])
