@@ -40,6 +40,9 @@ class BC(OfflinePhaseMixin, OffPolicyAlgorithm):
     :param bc_target_clip: Clip the dataset actions to ``[-bc_target_clip, bc_target_clip]`` as targets
         (``behaviour_cloning_loss``): a target at the bound of ``[-1, 1]`` drives the squashed action's pre-tanh
         mean without bound; 1 leaves them as they are
+    :param actor_ema_tau: Keep an exponential moving average of the actor's weights, moved by this rate after every
+        gradient step (``ema <- ema + tau * (actor - ema)``), and predict with it (``policy.ema_actor``); ``None``
+        (default): predict with the trained actor
     :param demos: Demonstrations: a robomimic-format HDF5 path, a list of paths or an in-memory ``DemoDataset``
     :param demo_filter_key: Filter key of the HDF5 ``mask`` group to load (e.g. ``"train"``)
     :param demo_key_map: Renames dataset observation keys to the env's keys
@@ -74,6 +77,7 @@ class BC(OfflinePhaseMixin, OffPolicyAlgorithm):
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
         bc_target_clip: float = 1.0,
+        actor_ema_tau: float | None = None,
         demos: DemoSource = None,
         demo_filter_key: str | None = None,
         demo_key_map: dict[str, str] | None = None,
@@ -105,6 +109,7 @@ class BC(OfflinePhaseMixin, OffPolicyAlgorithm):
         )
         check_target_clip(bc_target_clip, "bc_target_clip")
         self.bc_target_clip = bc_target_clip
+        self._set_actor_ema(actor_ema_tau)
         self.demo_paths = demo_paths(demos)
         self._demo_dataset = None if self.demo_paths is not None else demos
         self.demo_filter_key = demo_filter_key
@@ -145,6 +150,7 @@ class BC(OfflinePhaseMixin, OffPolicyAlgorithm):
             self.policy.actor.optimizer.zero_grad()
             loss.backward()
             self.policy.actor.optimizer.step()
+            self._update_ema_actor()
             losses.append(loss.item())
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")

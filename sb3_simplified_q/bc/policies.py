@@ -21,9 +21,12 @@ class BCPolicy(SimplifiedQPolicy):
         self.actor.optimizer = self.optimizer_class(self.actor.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
         self.critic = None  # type: ignore[assignment]
         self.critic_target = None
+        self._build_ema_actor()
 
     def set_training_mode(self, mode: bool) -> None:
         self.actor.set_training_mode(mode)
+        if self.ema_actor is not None:
+            self.ema_actor.set_training_mode(False)
         self.training = mode
 
 

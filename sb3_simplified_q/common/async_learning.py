@@ -116,9 +116,9 @@ class AsyncRunner:
                 self._cond.notify_all()
 
     def publish(self) -> None:
-        """Copy the learner's actor weights to the acting policy."""
-        source = getattr(self.model.policy, "actor", self.model.policy)
-        target = getattr(self.acting_policy, "actor", self.acting_policy)
+        """Copy the learner's acting actor weights (its averaged actor when ``actor_ema_tau`` is set) to the acting policy."""
+        source = getattr(self.model.policy, "acting_actor", getattr(self.model.policy, "actor", self.model.policy))
+        target = getattr(self.acting_policy, "acting_actor", getattr(self.acting_policy, "actor", self.acting_policy))
         with self._weights_lock:  # (called between two updates, or once the learner has stopped: the source is still)
             target.load_state_dict(source.state_dict())
         self._since_publish = 0

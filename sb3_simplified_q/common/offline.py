@@ -34,6 +34,27 @@ class OfflinePhaseMixin:
     demo_key_map: dict[str, str] | None
     _demo_dataset: Any
     _offline_steps_done: int
+    # (class default: a model saved before the option existed loads without it)
+    actor_ema_tau: float | None = None
+
+    def _set_actor_ema(self, actor_ema_tau: float | None) -> None:
+        """
+        Check and keep ``actor_ema_tau`` and ask the policy for its averaged actor (``policy_kwargs["actor_ema"]``).
+        The host class calls it in ``__init__`` after SB3's, before ``_setup_model``.
+
+        :param actor_ema_tau: The rate of the actor's exponential moving average, in (0, 1], or ``None`` (off)
+        """
+        if actor_ema_tau is not None and not 0.0 < actor_ema_tau <= 1.0:
+            raise ValueError(f"actor_ema_tau must be in (0, 1] or None, got {actor_ema_tau}")
+        if "actor_ema" in (self.policy_kwargs or {}):
+            raise ValueError("actor_ema is set by the algorithm's actor_ema_tau: do not set it in policy_kwargs")
+        self.actor_ema_tau = actor_ema_tau
+        self.policy_kwargs = {**(self.policy_kwargs or {}), "actor_ema": actor_ema_tau is not None}
+
+    def _update_ema_actor(self) -> None:
+        """After an actor step: move the policy's averaged actor towards it (``actor_ema_tau``; nothing when off)."""
+        if self.actor_ema_tau is not None:
+            self.policy.update_ema_actor(self.actor_ema_tau)
 
     def _add_demos(self) -> None:
         """Load the configured demos into the demo store of the replay buffer (validated first: all or nothing)."""

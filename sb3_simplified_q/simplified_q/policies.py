@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -705,6 +706,9 @@ class SimplifiedQPolicy(SACPolicy):
         also the latent cache's encoding), under bfloat16 autocast (AMX on recent Intel CPUs, tensor cores on GPUs);
         parameters, optimiser state, trained features extractors, Q-value heads and losses stay float32; the critic's
         penultimate features are bfloat16. ``None`` (default): float32 throughout.
+    :param actor_ema: Keep ``ema_actor``, an exponential moving average of the actor's trained weights (the algorithm's
+        ``actor_ema_tau`` sets it and updates it after every actor step): the policy acts (``predict``) with it, the
+        losses train ``actor``. ``False`` (default): ``predict`` uses ``actor``
 
     With ``ImageDictExtractor`` (the paper's image encoder) the extractor scales the images itself (SB3's
     ``normalize_images`` is turned off), and an end-to-end (``"e2e"``) encoder cannot be shared: the actor and the critic
@@ -737,6 +741,7 @@ class SimplifiedQPolicy(SACPolicy):
         critic_activation_fn: type[nn.Module] | None = None,
         batch_norm_kwargs: dict[str, Any] | None = None,
         mixed_precision: str | None = None,
+        actor_ema: bool = False,
     ):
         if critic_norm not in CRITIC_NORMS:
             raise ValueError(f"Unknown critic_norm {critic_norm!r}, expected one of {CRITIC_NORMS}")
@@ -752,6 +757,8 @@ class SimplifiedQPolicy(SACPolicy):
         self.critic_activation_fn = critic_activation_fn
         self.batch_norm_kwargs = batch_norm_kwargs
         self.mixed_precision = mixed_precision
+        self.actor_ema = actor_ema
+        self.ema_actor: Actor | None = None
         super().__init__(
             observation_space,
             action_space,
@@ -793,6 +800,51 @@ class SimplifiedQPolicy(SACPolicy):
         for module in self.modules():  # frozen image encoders (and so the latent cache's encoding) follow mixed_precision
             if isinstance(module, ImageDictExtractor) and module.frozen:
                 module.autocast_dtype = MIXED_PRECISION[self.mixed_precision]
+        self._build_ema_actor()
+
+    def _build_ema_actor(self) -> None:
+        """``ema_actor``: a copy of the actor without its optimiser and gradients, when ``actor_ema`` is on."""
+        self.ema_actor = None
+        self._ema_pairs: tuple[list[th.Tensor], list[th.Tensor]] | None = None
+        if not self.actor_ema:
+            return
+        optimizer, self.actor.optimizer = self.actor.optimizer, None
+        try:
+            ema_actor = copy.deepcopy(self.actor)
+        finally:
+            self.actor.optimizer = optimizer
+        del ema_actor.optimizer
+        ema_actor.requires_grad_(False)
+        self.ema_actor = ema_actor
+
+    @property
+    def acting_actor(self) -> Actor:
+        """The actor ``predict`` uses: ``ema_actor`` when ``actor_ema`` is on, else ``actor``."""
+        return self.actor if self.ema_actor is None else self.ema_actor
+
+    @th.no_grad()
+    def update_ema_actor(self, tau: float) -> None:
+        """
+        Move ``ema_actor``'s weights towards the actor's: ``ema <- ema + tau * (actor - ema)`` for every trained
+        parameter (a frozen encoder's stay as they are).
+
+        :param tau: The averaging rate, in (0, 1]
+        """
+        if self.ema_actor is None:
+            raise ValueError("update_ema_actor needs a policy built with actor_ema=True")
+        if self._ema_pairs is None:
+            pairs = [(p, e) for p, e in zip(self.actor.parameters(), self.ema_actor.parameters()) if p.requires_grad]
+            self._ema_pairs = ([p for p, _ in pairs], [e for _, e in pairs])
+        trained, averaged = self._ema_pairs
+        th._foreach_lerp_(averaged, trained, tau)
+
+    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        return self.acting_actor(observation, deterministic)
+
+    def set_training_mode(self, mode: bool) -> None:
+        super().set_training_mode(mode)
+        if self.ema_actor is not None:
+            self.ema_actor.set_training_mode(False)  # (it is never trained)
 
     def make_actor(self, features_extractor: BaseFeaturesExtractor | None = None) -> Actor:
         actor_kwargs = self._update_features_extractor(self.actor_kwargs, features_extractor)
@@ -841,6 +893,7 @@ class SimplifiedQPolicy(SACPolicy):
             critic_activation_fn=self.critic_activation_fn,
             batch_norm_kwargs=self.batch_norm_kwargs,
             mixed_precision=self.mixed_precision,
+            actor_ema=self.actor_ema,
         )
         return data
 

@@ -147,6 +147,9 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
     :param bc_target_clip: Clip the demo actions to ``[-bc_target_clip, bc_target_clip]`` as the BC term's targets
         (``behaviour_cloning_loss``): a target at the bound of ``[-1, 1]`` drives the squashed action's pre-tanh
         mean without bound; 1 leaves them as they are
+    :param actor_ema_tau: Keep an exponential moving average of the actor's weights, moved by this rate after every
+        actor step (``ema <- ema + tau * (actor - ema)``), and act with it (``predict``: evaluation and, online, the
+        exploration; ``policy.ema_actor``) while the losses train the actor; ``None`` (default): act with the actor
     :param demos: Demonstrations: a robomimic-format HDF5 path, a list of paths or an in-memory ``DemoDataset``
     :param demo_filter_key: Filter key of the HDF5 ``mask`` group to load (e.g. ``"train"``)
     :param demo_key_map: Renames dataset observation keys to the env's keys (``{"dataset_key": "env_key"}``)
@@ -227,6 +230,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         actor_bc_coef: float | str = "auto",
         actor_bc_scale: str = "grad",
         bc_target_clip: float = 1.0,
+        actor_ema_tau: float | None = None,
         demos: DemoSource = None,
         demo_filter_key: str | None = None,
         demo_key_map: dict[str, str] | None = None,
@@ -361,6 +365,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         if "use_target_network" in self.policy_kwargs:
             raise ValueError("use_target_network is an algorithm argument: do not set it in policy_kwargs")
         self.policy_kwargs["use_target_network"] = self.use_target_network
+        self._set_actor_ema(actor_ema_tau)
         if _init_setup_model:
             self._setup_model()
 
@@ -712,6 +717,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
                 if self._critic_has_modes:
                     self.critic.set_training_mode(True)
                 self.actor.optimizer.step()
+                self._update_ema_actor()
                 if ent_coef_optimizer is not None:
                     ent_coef_optimizer.step()
 
