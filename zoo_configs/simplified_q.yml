@@ -99,9 +99,9 @@ cpu_scale:
     return_floor: auto
     ntk_coef: auto
   # Can needs more precise actions than Lift: a 256x256 actor at lr 1e-4 (robomimic's BC rate) for 80K offline steps
-  # (docs/robomimic.md: seeds 0, 1 best 92% / 86% at 80K / 100K, against 50% for seed 0 at 3e-4; every learner's
-  # success falls after its peak, so keep the best checkpoint with HeldOutEvalCallback(best_model_save_path=...,
-  # offline_eval_every=10000))
+  # (docs/robomimic.md, 3 seeds: best 89% (92 / 86 / 88), the mean over the seeds highest at 80K (83%), last (100K) 65%;
+  # seed 0 at 3e-4: 50%; every learner's success falls after its peak, so keep the best checkpoint with
+  # HeldOutEvalCallback(best_model_save_path=..., offline_eval_every=10000))
   RobomimicCan-v0:
     <<: *robomimic_cpu
     learning_rate: !!float 1e-4
