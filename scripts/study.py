@@ -59,7 +59,7 @@ BASE_KWARGS: dict[str, Any] = {
 }
 #: The settings --kwargs may change on a model started with --init-from: those of its online phase
 ONLINE_KEYS = ("online_learning_rate", "gradient_steps")
-#: Keys of BASE_KWARGS that BC takes
+#: Keys of BASE_KWARGS that BC takes (its --kwargs entries are all passed on)
 BC_KEYS = ("learning_rate", "batch_size", "buffer_size", "bc_target_clip")
 
 
@@ -183,7 +183,9 @@ def build_model(args: argparse.Namespace, env: gym.Env, demos: str) -> Any:
         kwargs["policy_kwargs"] = {**kwargs["policy_kwargs"], **image_kwargs}
         kwargs["replay_buffer_class"] = LatentCacheReplayBuffer
     if args.algo == "bc":
+        # the base settings BC takes, and every --kwargs entry (one BC does not take raises: nothing is dropped)
         bc_kwargs = {key: kwargs[key] for key in BC_KEYS if key in kwargs}
+        bc_kwargs.update({key: value for key, value in overrides.items() if key != "policy_kwargs"})
         bc_kwargs["policy_kwargs"] = kwargs["policy_kwargs"]  # the same actor (the critic entries are ignored)
         return ALGOS["bc"]("MultiInputPolicy", env, demos=demos, seed=args.seed, **bc_kwargs)
     return ALGOS[args.algo]("MultiInputPolicy", env, demos=demos, seed=args.seed, **kwargs)

@@ -437,3 +437,16 @@ def test_study_build_model_resolves_class_names_in_the_json(sweep_demos):
     optimizer = model.policy.actor.optimizer
     assert isinstance(optimizer, th.optim.AdamW) and optimizer.param_groups[0]["weight_decay"] == 0.1
     assert any(isinstance(layer, th.nn.ReLU) for layer in model.policy.actor.latent_pi)
+
+
+def test_study_passes_every_kwargs_entry_to_bc(sweep_demos):
+    """BC gets each --kwargs entry (the base settings only where it takes them): a BC option reaches the model, and one
+    BC does not take is an error rather than a silently different run."""
+    study = load_script("study")
+    env = gym.make("VacuumGraspState-v0")
+    args = study.parse_args(["--name", "t", "--algo", "bc", "--kwargs", json.dumps({"actor_ema_tau": 0.01})])
+    model = study.build_model(args, env, sweep_demos)
+    assert model.actor_ema_tau == 0.01 and model.policy.ema_actor is not None
+    args = study.parse_args(["--name", "t", "--algo", "bc", "--kwargs", json.dumps({"cql_alpha": 1.0})])
+    with pytest.raises(TypeError, match="cql_alpha"):
+        study.build_model(args, env, sweep_demos)
