@@ -118,3 +118,38 @@ def test_async_learning_publishes_the_average():
     runner.publish()
     assert th.equal(flat(runner.acting_policy.ema_actor), flat(model.policy.ema_actor))
     assert runner.acting_policy.acting_actor is runner.acting_policy.ema_actor
+
+
+def test_image_agent_with_the_latent_cache_acts_with_the_average():
+    """The frozen-encoder image agent: the average keeps the encoder as it is (not trained, not averaged) and predict()
+    on raw images runs the averaged heads."""
+    from sb3_simplified_q.common.extractors import image_policy_kwargs
+    from sb3_simplified_q.data.datasets import DemoDataset
+    from sb3_simplified_q.data.latent_cache import LatentCacheReplayBuffer
+    from tests.conftest import DictImageEnv
+    from tests.test_latent_cache import SMALL_ENCODER, episode
+
+    model = SimplifiedQ(
+        "MultiInputPolicy",
+        DictImageEnv(),
+        batch_size=8,
+        gradient_steps=2,
+        demos=DemoDataset([episode(10, 0, seed=1)]),
+        offline_gradient_steps=6,
+        policy_kwargs=image_policy_kwargs("random", actor_arch=(16,), critic_arch=(16,), **SMALL_ENCODER),
+        replay_buffer_class=LatentCacheReplayBuffer,
+        actor_ema_tau=0.3,
+        seed=0,
+        device="cpu",
+    )
+    model.learn(12)
+    actor, average = model.policy.actor, model.policy.ema_actor
+    encoder = {name: param for name, param in average.named_parameters() if name.startswith("features_extractor")}
+    assert encoder and all(
+        th.equal(param, dict(actor.named_parameters())[name]) for name, param in encoder.items()
+    )  # the frozen encoder: the same weights in both
+    assert not th.allclose(flat(average.latent_pi), flat(actor.latent_pi))
+    obs = model.env.reset()
+    with th.no_grad():
+        expected = average(model.policy.obs_to_tensor(obs)[0], deterministic=True).numpy()
+    np.testing.assert_allclose(model.predict(obs, deterministic=True)[0], model.policy.unscale_action(expected), atol=1e-6)
