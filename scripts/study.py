@@ -249,9 +249,10 @@ def main(argv: list[str] | None = None) -> None:
         )
 
     evals = sorted(set(args.offline_evals or [args.offline_steps]))
-    done = model._offline_steps_done if resumed or args.init_from else 0  # (a resumed run's earlier evaluations: --out)
-    if resumed or args.init_from:
-        how, source = ("started", args.init_from) if args.init_from else ("resumed", args.checkpoint)
+    source = args.init_from or (args.checkpoint if resumed else None)  # the checkpoint the model came from
+    done = model._offline_steps_done if source else 0  # (a resumed run's earlier evaluations are in --out)
+    if source:
+        how = "started" if args.init_from else "resumed"
         print(f"[study] {args.name} seed={args.seed} {how} from {source} at offline={done}", flush=True)
     if args.init_from is not None and max(evals) < done:
         raise SystemExit(f"--init-from: the checkpoint has {done} offline steps, past --offline-steps / --offline-evals")

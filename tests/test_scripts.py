@@ -347,8 +347,8 @@ def test_study_init_from_runs_online_from_another_runs_checkpoint(tmp_path, swee
     assert {line["phase"] for line in lines[1:]} == {"online"} and lines[-1]["attempts"] == 2
     assert {path: path.stat().st_mtime_ns for path in source.rglob("*")} == snapshot
     assert json.loads(lines[-1]["kwargs"]) == settings
-    model = load_script("study").resume_from(str(source))
-    load_script("study").set_online_settings(model, settings)
+    model = study.resume_from(str(source))
+    study.set_online_settings(model, settings)
     assert model.gradient_steps == -1 and model.online_lr_schedule(1.0) == pytest.approx(5e-5)
     with pytest.raises(SystemExit):  # the checkpoint's own settings run: --kwargs cannot change the others
         study.parse_args(["--name", "x", "--init-from", str(source), "--kwargs", json.dumps({"batch_size": 8})])

@@ -23,12 +23,6 @@ class BCPolicy(SimplifiedQPolicy):
         self.critic_target = None
         self._build_ema_actor()
 
-    def set_training_mode(self, mode: bool) -> None:
-        self.actor.set_training_mode(mode)
-        if self.ema_actor is not None:
-            self.ema_actor.set_training_mode(False)
-        self.training = mode
-
 
 class CnnBCPolicy(BCPolicy):
     """BC policy with SB3's NatureCNN features extractor."""

@@ -842,9 +842,12 @@ class SimplifiedQPolicy(SACPolicy):
         return self.acting_actor(observation, deterministic)
 
     def set_training_mode(self, mode: bool) -> None:
-        super().set_training_mode(mode)
+        self.actor.set_training_mode(mode)
+        if self.critic is not None:  # (BC's policy has none)
+            self.critic.set_training_mode(mode)
         if self.ema_actor is not None:
             self.ema_actor.set_training_mode(False)  # (it is never trained)
+        self.training = mode
 
     def make_actor(self, features_extractor: BaseFeaturesExtractor | None = None) -> Actor:
         actor_kwargs = self._update_features_extractor(self.actor_kwargs, features_extractor)
