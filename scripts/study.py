@@ -58,7 +58,7 @@ BASE_KWARGS: dict[str, Any] = {
     },
 }
 #: The settings --kwargs may change on a model started with --init-from: those of its online phase
-ONLINE_KEYS = ("online_learning_rate", "gradient_steps")
+ONLINE_KEYS = ("online_learning_rate", "gradient_steps", "actor_ema_tau")
 #: Keys of BASE_KWARGS that BC takes (its --kwargs entries are all passed on)
 BC_KEYS = ("learning_rate", "batch_size", "buffer_size", "bc_target_clip")
 
@@ -160,7 +160,10 @@ def set_online_settings(model: Any, settings: dict[str, Any]) -> None:
     :param settings: Entries of ``ONLINE_KEYS``
     """
     for key, value in settings.items():
-        setattr(model, key, value)
+        if key == "actor_ema_tau":  # the averaged actor starts from the checkpoint's actor
+            model.set_actor_ema(value)
+        else:
+            setattr(model, key, value)
     if "online_learning_rate" in settings:
         model._setup_online_lr_schedule()
 

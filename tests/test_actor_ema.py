@@ -93,6 +93,34 @@ def test_rate_one_follows_the_actor_and_none_keeps_no_copy(algo):
     assert off.actor_ema_tau is None and off.policy.ema_actor is None and off.policy.acting_actor is off.policy.actor
 
 
+@pytest.mark.parametrize("algo", [SimplifiedQ, BC])
+def test_set_actor_ema_on_a_loaded_model(algo, tmp_path):
+    """A model trained without the average gets one later (a loaded offline checkpoint before its online phase): it
+    starts as a copy of the actor, moves by the new rate, is saved, and turned off the policy acts with the actor."""
+    model = chain_model(algo)
+    model.learn(12)
+    model.save(tmp_path / "offline.zip")
+    model.save_replay_buffer(tmp_path / "buffer.pkl")
+    loaded = algo.load(tmp_path / "offline.zip", env=model.env, device="cpu")
+    loaded.load_replay_buffer(tmp_path / "buffer.pkl")
+    assert loaded.policy.ema_actor is None
+    loaded.set_actor_ema(0.1)
+    assert loaded.actor_ema_tau == 0.1 and th.equal(flat(loaded.policy.ema_actor), flat(loaded.policy.actor))
+    start = flat(loaded.policy.actor).clone()
+    loaded.learn(12, reset_num_timesteps=False)
+    actor, average = flat(loaded.policy.actor), flat(loaded.policy.ema_actor)
+    assert not th.allclose(actor, start) and not th.allclose(average, actor)  # trained, and the average lags it
+    loaded.set_actor_ema(0.5)  # a new rate keeps the average it has
+    assert loaded.actor_ema_tau == 0.5 and th.equal(flat(loaded.policy.ema_actor), average)
+    loaded.save(tmp_path / "online.zip")
+    again = algo.load(tmp_path / "online.zip", device="cpu")
+    assert again.actor_ema_tau == 0.5 and th.equal(flat(again.policy.ema_actor), average)
+    again.set_actor_ema(None)
+    assert again.actor_ema_tau is None and again.policy.acting_actor is again.policy.actor
+    with pytest.raises(ValueError, match="actor_ema_tau"):
+        again.set_actor_ema(0.0)
+
+
 @pytest.mark.parametrize("tau", [0.0, -0.1, 1.5])
 def test_rate_outside_zero_one_is_refused(tau):
     with pytest.raises(ValueError, match="actor_ema_tau"):

@@ -350,6 +350,12 @@ def test_study_init_from_runs_online_from_another_runs_checkpoint(tmp_path, swee
     model = study.resume_from(str(source))
     study.set_online_settings(model, settings)
     assert model.gradient_steps == -1 and model.online_lr_schedule(1.0) == pytest.approx(5e-5)
+    assert model.policy.ema_actor is None
+    study.set_online_settings(model, {"actor_ema_tau": 0.01})  # the average starts from the checkpoint's actor
+    assert model.actor_ema_tau == 0.01 and th.equal(
+        th.cat([p.flatten() for p in model.policy.ema_actor.parameters()]),
+        th.cat([p.detach().flatten() for p in model.policy.actor.parameters()]),
+    )
     with pytest.raises(SystemExit):  # the checkpoint's own settings run: --kwargs cannot change the others
         study.parse_args(["--name", "x", "--init-from", str(source), "--kwargs", json.dumps({"batch_size": 8})])
     with pytest.raises(SystemExit):

@@ -44,12 +44,30 @@ class OfflinePhaseMixin:
 
         :param actor_ema_tau: The rate of the actor's exponential moving average, in (0, 1], or ``None`` (off)
         """
-        if actor_ema_tau is not None and not 0.0 < actor_ema_tau <= 1.0:
-            raise ValueError(f"actor_ema_tau must be in (0, 1] or None, got {actor_ema_tau}")
         if "actor_ema" in (self.policy_kwargs or {}):
             raise ValueError("actor_ema is set by the algorithm's actor_ema_tau: do not set it in policy_kwargs")
+        self._keep_actor_ema_tau(actor_ema_tau)
+
+    def _keep_actor_ema_tau(self, actor_ema_tau: float | None) -> None:
+        """Check ``actor_ema_tau`` and keep it, with the matching ``policy_kwargs["actor_ema"]``."""
+        if actor_ema_tau is not None and not 0.0 < actor_ema_tau <= 1.0:
+            raise ValueError(f"actor_ema_tau must be in (0, 1] or None, got {actor_ema_tau}")
         self.actor_ema_tau = actor_ema_tau
         self.policy_kwargs = {**(self.policy_kwargs or {}), "actor_ema": actor_ema_tau is not None}
+
+    def set_actor_ema(self, actor_ema_tau: float | None) -> None:
+        """
+        Turn the averaged actor on or off, or change its rate, on a built model: a loaded offline checkpoint, say,
+        before its online phase. Turned on, the average starts from the actor's weights as they are now; a new rate
+        keeps the average it has; off, the policy acts with the actor again. Saved with the model as if it had been
+        given to the constructor.
+
+        :param actor_ema_tau: The rate of the actor's exponential moving average, in (0, 1], or ``None`` (off)
+        """
+        self._keep_actor_ema_tau(actor_ema_tau)
+        if self.policy.actor_ema != (actor_ema_tau is not None):
+            self.policy.actor_ema = actor_ema_tau is not None
+            self.policy._build_ema_actor()
 
     def _update_ema_actor(self) -> None:
         """After an actor step: move the policy's averaged actor towards it (``actor_ema_tau``; nothing when off)."""
