@@ -351,7 +351,11 @@ def test_study_init_from_runs_online_from_another_runs_checkpoint(tmp_path, swee
     study.set_online_settings(model, settings)
     assert model.gradient_steps == -1 and model.online_lr_schedule(1.0) == pytest.approx(5e-5)
     assert model.policy.ema_actor is None
-    study.set_online_settings(model, {"actor_ema_tau": 0.01})  # the average starts from the checkpoint's actor
+    study.set_online_settings(model, {"actor_ema_tau": 0.01, "actor_bc_coef": 2.5})  # the average: the checkpoint's actor
+    assert model.actor_bc_coef == 2.5
+    with pytest.raises(ValueError, match="no setting 'actor_bc_coef'"):
+        bc = study.ALGOS["bc"]("MultiInputPolicy", gym.make("VacuumGraspState-v0"), demos=sweep_demos)
+        study.set_online_settings(bc, {"actor_bc_coef": 1.0})
     assert model.actor_ema_tau == 0.01 and th.equal(
         th.cat([p.flatten() for p in model.policy.ema_actor.parameters()]),
         th.cat([p.detach().flatten() for p in model.policy.actor.parameters()]),
