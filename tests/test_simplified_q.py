@@ -327,6 +327,38 @@ def test_auto_settings_follow_the_demonstrations(tmp_path):
     assert (cql.cql_alpha, cql.ntk_coef, cql.n_steps) == (0.0, 0.0, 1)
 
 
+def test_settings_assigned_after_auto_survive_learn(tmp_path):
+    """A value assigned to an ``"auto"`` setting after construction or ``load`` (the online phase of a loaded offline
+    checkpoint) is the user's from then on: ``learn`` does not resolve it back, and the online optimisers get the
+    assigned rate (before this, both were silently reset to the ``"auto"`` values)."""
+    demos = _pendulum_demos()
+    kwargs = dict(demos=demos, batch_size=16, learning_starts=0, policy_kwargs=dict(net_arch=[8]), seed=0)
+    model = SimplifiedQ("MlpPolicy", "Pendulum-v1", **kwargs)
+    assert (model.online_learning_rate, model.actor_bc_coef) == (5e-5, 1.0)
+    model.save(tmp_path / "offline.zip")
+    loaded = SimplifiedQ.load(tmp_path / "offline.zip", env=model.env)
+    loaded.replay_buffer.add_demos(demos)
+    for trained in (model, loaded):
+        trained.online_learning_rate, trained.actor_bc_coef, trained.cql_alpha = 2e-5, 2.5, 0.5
+        trained.learn(200)  # one episode, then its updates
+        assert (trained.online_learning_rate, trained.actor_bc_coef, trained.cql_alpha) == (2e-5, 2.5, 0.5)
+        assert trained.online_learning_rate_setting == 2e-5 and trained.ntk_coef_setting == "auto"  # the others: auto
+        rates = [group["lr"] for opt in (trained.actor.optimizer, trained.critic.optimizer) for group in opt.param_groups]
+        assert rates == pytest.approx([2e-5] * len(rates))
+    model.save(tmp_path / "online.zip")
+    again = SimplifiedQ.load(tmp_path / "online.zip", env=model.env)
+    again.replay_buffer.add_demos(demos)
+    again.learn(2)
+    assert (again.online_learning_rate, again.actor_bc_coef, again.cql_alpha) == (2e-5, 2.5, 0.5)
+    assert again.online_lr_schedule(1.0) == pytest.approx(2e-5)
+    # "auto" given to load again: the auto value, and still "auto"
+    auto = SimplifiedQ.load(tmp_path / "online.zip", env=model.env, online_learning_rate="auto")
+    auto.replay_buffer.add_demos(demos)
+    auto.learn(2)
+    assert (auto.online_learning_rate, auto.online_learning_rate_setting) == (5e-5, "auto")
+    assert auto.online_lr_schedule(1.0) == pytest.approx(5e-5)
+
+
 @pytest.mark.parametrize(
     "kwargs", [dict(cql_alpha="on"), dict(ntk_coef="autox"), dict(n_steps="three"), dict(use_target_network="yes")]
 )

@@ -391,6 +391,8 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
             if getattr(self, name, None) == "auto":
                 setattr(self, f"{name}_setting", "auto")
                 setattr(self, name, _resolve_auto({name: "auto"}, has_demos=self.has_demos())[name])
+                if getattr(self, "_auto_resolved", None) is not None:  # (so the value is not taken for an assignment)
+                    self._auto_resolved[name] = getattr(self, name)
         if self.replay_buffer_class is None:
             self.replay_buffer_class = (
                 DictDemoReplayBuffer if isinstance(self.observation_space, spaces.Dict) else DemoReplayBuffer
@@ -470,6 +472,12 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         """Set the settings given as ``"auto"`` (``AUTO_WITH_DEMOS``) from whether there are demonstrations."""
         current = self._auto_values()
         settings = {name: getattr(self, f"{name}_setting", None) for name in current}
+        last = getattr(self, "_auto_resolved", None)  # the values "auto" gave the last time
+        for name, setting in settings.items():
+            if setting == "auto" and last is not None and name in last and not _same_setting(current[name], last[name]):
+                # assigned since (``model.online_learning_rate = 2e-5`` after ``load``): the user's value from now on
+                settings[name] = current[name]
+                setattr(self, f"{name}_setting", current[name])
         resolved = _resolve_auto(
             {name: current[name] if setting is None else setting for name, setting in settings.items()},
             has_demos=self.has_demos(),
@@ -481,11 +489,14 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
                 print(f"{type(self).__name__}: " + ", ".join(f"{name}={value}" for name, value in resolved.items()))
             for name, value in resolved.items():
                 setattr(self, name, value)
-            if self.online_learning_rate is not current["online_learning_rate"] and hasattr(self, "online_lr_schedule"):
-                self._setup_online_lr_schedule()
             if self.ent_coef != current["ent_coef"]:  # "auto" with demos: fixed, its optimiser dropped
                 self.log_ent_coef = self.ent_coef_optimizer = None
                 self.ent_coef_tensor = th.tensor(float(self.ent_coef), device=self.device)
+        self._auto_resolved = dict(resolved)
+        if hasattr(self, "online_lr_schedule") and not _same_setting(
+            self.online_learning_rate, getattr(self, "_online_lr_from", current["online_learning_rate"])
+        ):  # resolved from "auto" just now, or assigned since the schedule was made
+            self._setup_online_lr_schedule()
         if getattr(self, "use_target_network_setting", None) == "auto" and self.has_demos() and self.critic_target is not None:
             self._drop_target_network()  # demos arrived after the model was built: the paper's bootstrap
         if self._buffer_takes_n_steps and hasattr(self.replay_buffer, "add_demos"):
@@ -548,6 +559,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
     def _setup_online_lr_schedule(self) -> None:
         online = self.online_learning_rate if self.online_learning_rate is not None else self.learning_rate
         self.online_lr_schedule = FloatSchedule(online)
+        self._online_lr_from = self.online_learning_rate  # (a later assignment is picked up by the next learn)
 
     def _create_aliases(self) -> None:
         self.actor = self.policy.actor
@@ -918,6 +930,11 @@ def _resolve_auto(settings: dict[str, Any], has_demos: bool) -> dict[str, Any]:
     """The values in use of the settings (``AUTO_WITH_DEMOS``' keys): as given, or ``"auto"`` from ``has_demos``."""
     auto = AUTO_WITH_DEMOS if has_demos else AUTO_WITHOUT_DEMOS
     return {name: _AUTO_TYPES[name](auto[name] if value == "auto" else value) for name, value in settings.items()}
+
+
+def _same_setting(a: Any, b: Any) -> bool:
+    """Whether two values of a setting are the same (a schedule, a callable, only when it is the same object)."""
+    return a is b or (not callable(a) and not callable(b) and type(a) is type(b) and a == b)
 
 
 def _check_auto(**coefficients: float | str) -> None:
