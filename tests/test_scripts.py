@@ -347,9 +347,12 @@ def test_study_init_from_runs_online_from_another_runs_checkpoint(tmp_path, swee
     assert {line["phase"] for line in lines[1:]} == {"online"} and lines[-1]["attempts"] == 2
     assert {path: path.stat().st_mtime_ns for path in source.rglob("*")} == snapshot
     assert json.loads(lines[-1]["kwargs"]) == settings
-    model = study.resume_from(str(source))
+    model = study.resume_from(str(source), env=gym.make("VacuumGraspState-v0"))
+    assert model.online_learning_rate == 3e-4  # the study's base setting, given to the offline run's constructor
     study.set_online_settings(model, settings)
-    assert model.gradient_steps == -1 and model.online_lr_schedule(1.0) == pytest.approx(5e-5)
+    model.learn(60)  # the settings hold in the online phase (learn() once put the constructor's back)
+    rates = [group["lr"] for opt in (model.actor.optimizer, model.critic.optimizer) for group in opt.param_groups]
+    assert model.gradient_steps == -1 and rates == pytest.approx([5e-5] * len(rates))
     assert model.policy.ema_actor is None
     study.set_online_settings(model, {"actor_ema_tau": 0.01, "actor_bc_coef": 2.5})  # the average: the checkpoint's actor
     assert model.actor_bc_coef == 2.5

@@ -351,6 +351,25 @@ def test_settings_assigned_after_auto_survive_learn(tmp_path):
     again.learn(2)
     assert (again.online_learning_rate, again.actor_bc_coef, again.cql_alpha) == (2e-5, 2.5, 0.5)
     assert again.online_lr_schedule(1.0) == pytest.approx(2e-5)
+    # a save from before the resolved values were kept (the study's offline checkpoints): the same
+    del model._auto_resolved, model._online_lr_from
+    model.online_learning_rate, model.actor_bc_coef, model.cql_alpha = 5e-5, 1.0, 1.0
+    model.online_learning_rate_setting = model.actor_bc_coef_setting = model.cql_alpha_setting = "auto"
+    model.save(tmp_path / "old.zip")
+    old = SimplifiedQ.load(tmp_path / "old.zip", env=model.env)
+    old.replay_buffer.add_demos(demos)
+    old.online_learning_rate, old.actor_bc_coef = 2e-5, 2.5
+    old.learn(200)
+    assert (old.online_learning_rate, old.actor_bc_coef, old.cql_alpha) == (2e-5, 2.5, 1.0)
+    rates = [group["lr"] for opt in (old.actor.optimizer, old.critic.optimizer) for group in opt.param_groups]
+    assert rates == pytest.approx([2e-5] * len(rates))
+    # a value given to the constructor is replaced by an assignment the same way
+    given = SimplifiedQ("MlpPolicy", "Pendulum-v1", **kwargs, online_learning_rate=3e-4, actor_bc_coef=0.5)
+    given.online_learning_rate, given.actor_bc_coef = 2e-5, 2.5
+    given.learn(200)
+    assert (given.online_learning_rate, given.actor_bc_coef, given.online_learning_rate_setting) == (2e-5, 2.5, 2e-5)
+    rates = [group["lr"] for opt in (given.actor.optimizer, given.critic.optimizer) for group in opt.param_groups]
+    assert rates == pytest.approx([2e-5] * len(rates))
     # "auto" given to load again: the auto value, and still "auto"
     auto = SimplifiedQ.load(tmp_path / "online.zip", env=model.env, online_learning_rate="auto")
     auto.replay_buffer.add_demos(demos)

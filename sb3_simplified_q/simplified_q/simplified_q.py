@@ -387,12 +387,13 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
     def _setup_model(self) -> None:
         from sb3_simplified_q.data.buffers import DemoReplayBuffer, DictDemoReplayBuffer
 
+        if getattr(self, "_auto_resolved", None) is None:  # built now, or a save from before it was kept: as they are
+            self._auto_resolved = self._auto_values()
         for name in AUTO_WITH_DEMOS:  # SB3's ``load(path, **kwargs)`` sets a setting's "auto" directly: resolve it
             if getattr(self, name, None) == "auto":
                 setattr(self, f"{name}_setting", "auto")
                 setattr(self, name, _resolve_auto({name: "auto"}, has_demos=self.has_demos())[name])
-                if getattr(self, "_auto_resolved", None) is not None:  # (so the value is not taken for an assignment)
-                    self._auto_resolved[name] = getattr(self, name)
+                self._auto_resolved[name] = getattr(self, name)  # (so the value is not taken for an assignment)
         if self.replay_buffer_class is None:
             self.replay_buffer_class = (
                 DictDemoReplayBuffer if isinstance(self.observation_space, spaces.Dict) else DemoReplayBuffer
@@ -474,8 +475,9 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         settings = {name: getattr(self, f"{name}_setting", None) for name in current}
         last = getattr(self, "_auto_resolved", None)  # the values "auto" gave the last time
         for name, setting in settings.items():
-            if setting == "auto" and last is not None and name in last and not _same_setting(current[name], last[name]):
-                # assigned since (``model.online_learning_rate = 2e-5`` after ``load``): the user's value from now on
+            if last is not None and name in last and not _same_setting(current[name], last[name]):
+                # assigned since (``model.online_learning_rate = 2e-5`` after ``load``), over "auto" or a value given
+                # before: the user's value from now on
                 settings[name] = current[name]
                 setattr(self, f"{name}_setting", current[name])
         resolved = _resolve_auto(
