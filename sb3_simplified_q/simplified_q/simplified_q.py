@@ -474,7 +474,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         current = self._auto_values()
         settings = {name: getattr(self, f"{name}_setting", None) for name in current}
         last = getattr(self, "_auto_resolved", None)  # the values "auto" gave the last time
-        for name, setting in settings.items():
+        for name in settings:
             if last is not None and name in last and not _same_setting(current[name], last[name]):
                 # assigned since (``model.online_learning_rate = 2e-5`` after ``load``), over "auto" or a value given
                 # before: the user's value from now on
