@@ -470,7 +470,11 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
         return getattr(self, "_had_demos", False)
 
     def _resolve_auto_coefficients(self) -> None:
-        """Set the settings given as ``"auto"`` (``AUTO_WITH_DEMOS``) from whether there are demonstrations."""
+        """
+        Set the settings given as ``"auto"`` (``AUTO_WITH_DEMOS``) from whether there are demonstrations. A value
+        assigned to one of them since the last call (``model.actor_bc_coef = 2.5``) becomes its setting: assignments
+        are never undone here.
+        """
         current = self._auto_values()
         settings = {name: getattr(self, f"{name}_setting", None) for name in current}
         last = getattr(self, "_auto_resolved", None)  # the values "auto" gave the last time
