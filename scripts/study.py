@@ -58,7 +58,7 @@ BASE_KWARGS: dict[str, Any] = {
     },
 }
 #: The settings --kwargs may change on a model started with --init-from: those of its online phase
-ONLINE_KEYS = ("online_learning_rate", "gradient_steps", "actor_ema_tau", "actor_bc_coef")
+ONLINE_KEYS = ("online_learning_rate", "gradient_steps", "actor_ema_tau", "actor_bc_coef", "self_imitation")
 #: Keys of BASE_KWARGS that BC takes (its --kwargs entries are all passed on)
 BC_KEYS = ("learning_rate", "batch_size", "buffer_size", "bc_target_clip")
 
@@ -160,6 +160,10 @@ def set_online_settings(model: Any, settings: dict[str, Any]) -> None:
     :param settings: Entries of ``ONLINE_KEYS``
     """
     for key, value in settings.items():
+        if key == "self_imitation":  # the replay buffer's (rebuilt on load from replay_buffer_kwargs, so kept there too)
+            model.replay_buffer.self_imitation = bool(value)
+            model.replay_buffer_kwargs = {**model.replay_buffer_kwargs, "self_imitation": bool(value)}
+            continue
         if not hasattr(model, key):  # (BC has no actor_bc_coef: a setting it does not take is not dropped silently)
             raise ValueError(f"{type(model).__name__} has no setting {key!r}")
         if key == "actor_ema_tau":  # the averaged actor starts from the checkpoint's actor

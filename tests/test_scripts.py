@@ -356,6 +356,9 @@ def test_study_init_from_runs_online_from_another_runs_checkpoint(tmp_path, swee
     assert model.policy.ema_actor is None
     study.set_online_settings(model, {"actor_ema_tau": 0.01, "actor_bc_coef": 2.5})  # the average: the checkpoint's actor
     assert model.actor_bc_coef == 2.5
+    assert model.replay_buffer.self_imitation
+    study.set_online_settings(model, {"self_imitation": False})  # the paper's "w/o SIL" for the online phase
+    assert not model.replay_buffer.self_imitation and model.replay_buffer_kwargs["self_imitation"] is False
     with pytest.raises(ValueError, match="no setting 'actor_bc_coef'"):
         bc = study.ALGOS["bc"]("MultiInputPolicy", gym.make("VacuumGraspState-v0"), demos=sweep_demos)
         study.set_online_settings(bc, {"actor_bc_coef": 1.0})
