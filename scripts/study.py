@@ -138,6 +138,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "started again with the same folder resumes after the last evaluation it recorded",
     )
     parser.add_argument(
+        "--save-model",
+        default=None,
+        help="Save the model as it is at the end of the run (after its online phase) to this .zip (written atomically)",
+    )
+    parser.add_argument(
         "--init-from",
         default=None,
         help="Start from the newest checkpoint in another run's --checkpoint folder (read, never written): its offline "
@@ -286,6 +291,10 @@ def main(argv: list[str] | None = None) -> None:
     if args.episodes > 0 and args.algo != "bc":
         model.learn(total_timesteps=10 * 60 * args.episodes, callback=callback)
         callback.evaluate()
+    if args.save_model is not None:  # (e.g. to evaluate the online policy again: scripts/evaluate.py --stochastic)
+        tmp = f"{args.save_model}.tmp.zip"
+        model.save(tmp)
+        os.replace(tmp, args.save_model)
 
 
 if __name__ == "__main__":

@@ -337,7 +337,11 @@ def test_study_init_from_runs_online_from_another_runs_checkpoint(tmp_path, swee
     capsys.readouterr()
     online = ["--episodes", "2", "--eval-every", "1", "--out", str(o2o_records), "--init-from", str(source)]
     settings = {"online_learning_rate": 5e-5, "gradient_steps": -1}  # the online phase's settings may change
-    study.main(["--name", "o2o", *common, *online, "--kwargs", json.dumps(settings)])
+    final = tmp_path / "final.zip"
+    study.main(["--name", "o2o", *common, *online, "--kwargs", json.dumps(settings), "--save-model", str(final)])
+    saved = study.ALGOS["simplified_q"].load(final, device="cpu")  # the model after its online phase
+    assert saved._offline_steps_done == 20 and saved.num_timesteps > 0 and saved.online_learning_rate == 5e-5
+    assert not list(tmp_path.glob("*.tmp.zip"))
     assert "o2o seed=0 started from" in capsys.readouterr().out
     (offline,) = [json.loads(line) for line in offline_records.read_text().splitlines()]
     lines = [json.loads(line) for line in o2o_records.read_text().splitlines()]
