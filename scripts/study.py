@@ -27,7 +27,13 @@ from torch import nn
 
 import sb3_simplified_q.envs  # noqa: F401 - registers the envs
 from sb3_simplified_q import ALGOS
-from sb3_simplified_q.common.callbacks import AtomicCheckpointCallback, HeldOutEvalCallback, list_checkpoints, resume_from
+from sb3_simplified_q.common.callbacks import (
+    AtomicCheckpointCallback,
+    HeldOutEvalCallback,
+    list_checkpoints,
+    resume_from,
+    save_model_atomic,
+)
 from sb3_simplified_q.common.extractors import image_policy_kwargs
 from sb3_simplified_q.common.performance import keep_freed_memory
 from sb3_simplified_q.common.results import append_record, evaluation_record
@@ -174,9 +180,7 @@ def set_online_settings(model: Any, settings: dict[str, Any]) -> None:
         if key == "actor_ema_tau":  # the averaged actor starts from the checkpoint's actor
             model.set_actor_ema(value)
         else:
-            setattr(model, key, value)
-    if "online_learning_rate" in settings:
-        model._setup_online_lr_schedule()
+            setattr(model, key, value)  # (the next learn() keeps an assigned value and its online schedule)
 
 
 def build_model(args: argparse.Namespace, env: gym.Env, demos: str) -> Any:
@@ -292,9 +296,7 @@ def main(argv: list[str] | None = None) -> None:
         model.learn(total_timesteps=10 * 60 * args.episodes, callback=callback)
         callback.evaluate()
     if args.save_model is not None:  # (e.g. to evaluate the online policy again: scripts/evaluate.py --stochastic)
-        tmp = f"{args.save_model}.tmp.zip"
-        model.save(tmp)
-        os.replace(tmp, args.save_model)
+        save_model_atomic(model, args.save_model)
 
 
 if __name__ == "__main__":

@@ -341,7 +341,7 @@ def test_study_init_from_runs_online_from_another_runs_checkpoint(tmp_path, swee
     study.main(["--name", "o2o", *common, *online, "--kwargs", json.dumps(settings), "--save-model", str(final)])
     saved = study.ALGOS["simplified_q"].load(final, device="cpu")  # the model after its online phase
     assert saved._offline_steps_done == 20 and saved.num_timesteps > 0 and saved.online_learning_rate == 5e-5
-    assert not list(tmp_path.glob("*.tmp.zip"))
+    assert not list(tmp_path.glob(".model.*"))  # (save_model_atomic's temporary file)
     assert "o2o seed=0 started from" in capsys.readouterr().out
     (offline,) = [json.loads(line) for line in offline_records.read_text().splitlines()]
     lines = [json.loads(line) for line in o2o_records.read_text().splitlines()]

@@ -321,10 +321,7 @@ class HeldOutEvalCallback(BaseCallback):
 
         if self.best_model_save_path is None or (self.best_record is not None and rank(record) <= rank(self.best_record)):
             return
-        fd, tmp = tempfile.mkstemp(dir=self.best_model_save_path, prefix=".best_model.", suffix=".zip")
-        os.close(fd)
-        self.model.save(tmp)
-        os.replace(tmp, os.path.join(self.best_model_save_path, "best_model.zip"))
+        save_model_atomic(self.model, os.path.join(self.best_model_save_path, "best_model.zip"))
         self.best_record = dict(record)
         write_text_atomic(os.path.join(self.best_model_save_path, "best.json"), json.dumps(self.best_record, indent=2))
         if self.verbose > 0:
@@ -490,6 +487,19 @@ class AtomicCheckpointCallback(BaseCallback):
             return
         for old in list_checkpoints(self.save_path, self.name_prefix)[: -self.keep]:
             shutil.rmtree(old, ignore_errors=True)
+
+
+def save_model_atomic(model: BaseAlgorithm, path: str) -> None:
+    """
+    ``model.save(path)`` atomically: to a temporary file in the same folder, then ``os.replace``.
+
+    :param model: The model
+    :param path: The ``.zip`` to write
+    """
+    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), prefix=".model.", suffix=".zip")
+    os.close(fd)
+    model.save(tmp)
+    os.replace(tmp, path)
 
 
 def algo_name(model: BaseAlgorithm) -> str:
