@@ -6,7 +6,8 @@ held-out evaluations along the way. Every evaluation prints one ``[study]`` line
     python scripts/study.py --name sq --algo simplified_q --seed 0 --offline-steps 5000 --offline-evals 2500 5000 \\
         --episodes 200 --eval-every 50 --kwargs '{"cql_alpha": 1.0}' --out results/study/records.jsonl
 
-Evaluation attempt ``k`` is reset with seed ``1_000_000 + k`` (never a training or demo seed); deterministic actions.
+Evaluation attempt ``k`` is reset with seed ``1_000_000 + k`` (never a training or demo seed); deterministic actions
+(``--eval-stochastic`` also evaluates the sampled ones on the same attempts, without changing the run).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from sb3_simplified_q.common.callbacks import (
     resume_from,
     save_model_atomic,
 )
+from sb3_simplified_q.common.evaluation import evaluate_policy_success
 from sb3_simplified_q.common.extractors import image_policy_kwargs
 from sb3_simplified_q.common.performance import keep_freed_memory
 from sb3_simplified_q.common.results import append_record, evaluation_record
@@ -133,6 +135,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--demo-seed", type=int, default=0, help="Seed of the first demo attempt when --demos is recorded")
     parser.add_argument("--eval-seed", type=int, default=EVAL_SEED, help="Evaluation attempt k is reset with this + k")
     parser.add_argument(
+        "--eval-stochastic",
+        action="store_true",
+        help="Also evaluate the sampled actions at every evaluation, on the same attempts (success_stochastic and "
+        "p_stop_stochastic in the records); torch's random state is put back after, so the run itself is unchanged",
+    )
+    parser.add_argument(
         "--class-defaults",
         action="store_true",
         help="Build the algorithm with its own defaults (demos, seed and --kwargs only) instead of the study's settings",
@@ -161,6 +169,28 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if args.init_from is not None and set(json.loads(args.kwargs)) - set(ONLINE_KEYS):
         parser.error(f"--init-from runs the checkpoint's own settings; --kwargs may set only {', '.join(ONLINE_KEYS)}")
     return args
+
+
+def stochastic_evaluation(model: Any, env: gym.Env, n_episodes: int, seed: int) -> dict[str, float]:
+    """
+    Evaluate a model's sampled actions, leaving torch's random state (CPU and CUDA) as it was, so that the training
+    that follows draws what it would have drawn without this evaluation.
+
+    :param model: The model
+    :param env: The evaluation env
+    :param n_episodes: Attempts
+    :param seed: Seed of the first attempt (``evaluate_policy_success``)
+    :return: ``success_stochastic`` and ``p_stop_stochastic``
+    """
+    cpu_state = th.random.get_rng_state()
+    cuda_states = th.cuda.get_rng_state_all() if th.cuda.is_available() else None
+    try:
+        result = evaluate_policy_success(model, env, n_episodes=n_episodes, deterministic=False, seed=seed)
+    finally:
+        th.random.set_rng_state(cpu_state)
+        if cuda_states is not None:
+            th.cuda.set_rng_state_all(cuda_states)
+    return {"success_stochastic": result["success_rate"], "p_stop_stochastic": result["p_stop_rate"]}
 
 
 def set_online_settings(model: Any, settings: dict[str, Any]) -> None:
@@ -242,6 +272,7 @@ def main(argv: list[str] | None = None) -> None:
     start = time.time()
 
     def record_eval(phase: str, offline_steps: int, result: dict[str, Any]) -> None:
+        sampled = stochastic_evaluation(model, eval_env, args.eval_episodes, args.eval_seed) if args.eval_stochastic else {}
         record = evaluation_record(
             args.name,
             args.algo,
@@ -254,9 +285,12 @@ def main(argv: list[str] | None = None) -> None:
             wall_s=round(time.time() - start, 1),
             kwargs=args.kwargs,
             **({"init_from": args.init_from} if args.init_from else {}),
+            **sampled,
         )
         append_record(args.out, record)
         extra = "" if record["train_success"] is None else f" train_success={record['train_success']:.2f}"
+        if sampled:
+            extra += f" success_stochastic={sampled['success_stochastic']:.2f}"
         print(
             f"[study] {args.name} seed={args.seed} {phase} offline={offline_steps} attempts={record['attempts']} "
             f"success={record['success']:.2f} p_stop={record['p_stop']:.2f} return={record['mean_return']:.1f}{extra} "

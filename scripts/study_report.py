@@ -1,7 +1,8 @@
 """
 Aggregate the records of ``scripts/study.py`` over seeds: for each configuration and evaluation point, the success
 and P-stop rates over seeds as IQM and mean with 95% stratified bootstrap CIs (rliable), and the pooled success over
-all evaluation attempts with its Wilson 95% interval; then, per configuration with an online phase, the paper's
+all evaluation attempts with its Wilson 95% interval (and the sampled actions' success where ``study.py
+--eval-stochastic`` recorded it); then, per configuration with an online phase, the paper's
 ablation metric: the success and P-stop rates over all training attempts of the online phase (``[overall]`` lines);
 then, per configuration with several offline evaluations, the best evaluation of each seed (the paper's protocol:
 the best checkpoint) beside its last one (``[best]`` lines).
@@ -55,6 +56,9 @@ def main(argv: list[str] | None = None) -> None:
         s, p = stats["success"], stats["p_stop"]
         train = [runs[x]["train_success"] for x in seeds if runs[x].get("train_success") is not None]
         train_text = f" train_success_mean={np.mean(train):.2f}" if train else ""
+        sampled = [runs[x].get("success_stochastic") for x in seeds]
+        if all(v is not None for v in sampled):  # (study.py --eval-stochastic)
+            train_text += f" stochastic mean {np.mean(sampled):.2f} (per seed {' '.join(f'{v:.2f}' for v in sampled)})"
         print(
             f"[report] {name} {env} {phase} offline={offline_steps} attempts={attempts} seeds={seeds} "
             f"success IQM {s['iqm']:.2f} [{s['iqm_ci'][0]:.2f}, {s['iqm_ci'][1]:.2f}] mean {s['mean']:.2f} "

@@ -376,6 +376,30 @@ def test_study_init_from_runs_online_from_another_runs_checkpoint(tmp_path, swee
         study.parse_args(["--name", "x", "--init-from", str(source), "--checkpoint", str(tmp_path / "other")])
 
 
+def test_study_eval_stochastic_records_the_sampled_actions_without_changing_the_run(tmp_path, sweep_demos, capsys):
+    """--eval-stochastic adds the sampled actions' success at every evaluation; torch's random state is put back after
+    each, so the run (its offline and online updates, its deterministic evaluations) is the one without it."""
+    study, report = load_script("study"), load_script("study_report")
+    common = ["--name", "t", "--demos", sweep_demos, "--eval-episodes", "2", "--offline-steps", "10"]
+    common += ["--episodes", "2", "--eval-every", "1", "--kwargs", json.dumps({"batch_size": 8})]
+    plain, sampled = tmp_path / "plain.jsonl", tmp_path / "sampled.jsonl"
+    study.main([*common, "--out", str(plain)])
+    study.main([*common, "--out", str(sampled), "--eval-stochastic"])
+    without = [json.loads(line) for line in plain.read_text().splitlines()]
+    with_it = [json.loads(line) for line in sampled.read_text().splitlines()]
+    assert len(with_it) == len(without) == 3
+    for a, b in zip(without, with_it):
+        assert "success_stochastic" not in a and 0.0 <= b["success_stochastic"] <= 1.0 and "p_stop_stochastic" in b
+        for key in ("success", "mean_return", "train_success", "q_data", "q_pi", "action_error"):
+            assert a[key] == b[key], key
+    assert "success_stochastic=" in capsys.readouterr().out
+    report.main([str(sampled)])
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("[report]")]
+    assert len(lines) == 3 and all(" stochastic mean " in line for line in lines)
+    report.main([str(plain)])
+    assert " stochastic mean " not in capsys.readouterr().out
+
+
 def test_study_records_mh_demos_at_their_own_default_path(tmp_path, sweep_demos, monkeypatch):
     """--demo-quality mh asks the MH demonstrator for demos/<env>_mh_50.hdf5, so PH and MH demos never mix; --n-demos
     names its own file, so a larger demo set never reuses the 50-demo one."""
