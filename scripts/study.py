@@ -66,7 +66,7 @@ BASE_KWARGS: dict[str, Any] = {
     },
 }
 #: The settings --kwargs may change on a model started with --init-from: those of its online phase
-ONLINE_KEYS = ("online_learning_rate", "gradient_steps", "actor_ema_tau", "actor_bc_coef", "self_imitation")
+ONLINE_KEYS = ("online_learning_rate", "gradient_steps", "actor_ema_tau", "actor_bc_coef", "ent_coef", "self_imitation")
 #: Keys of BASE_KWARGS that BC takes (its --kwargs entries are all passed on)
 BC_KEYS = ("learning_rate", "batch_size", "buffer_size", "bc_target_clip")
 

@@ -370,6 +370,9 @@ def test_study_init_from_runs_online_from_another_runs_checkpoint(tmp_path, swee
         th.cat([p.flatten() for p in model.policy.ema_actor.parameters()]),
         th.cat([p.detach().flatten() for p in model.policy.actor.parameters()]),
     )
+    study.set_online_settings(model, {"ent_coef": 1e-4})  # the entropy coefficient the online losses use
+    model.learn(2)
+    assert model.ent_coef == 1e-4 and float(model.ent_coef_tensor) == pytest.approx(1e-4)
     with pytest.raises(SystemExit):  # the checkpoint's own settings run: --kwargs cannot change the others
         study.parse_args(["--name", "x", "--init-from", str(source), "--kwargs", json.dumps({"batch_size": 8})])
     with pytest.raises(SystemExit):

@@ -378,6 +378,35 @@ def test_settings_assigned_after_auto_survive_learn(tmp_path):
     assert auto.online_lr_schedule(1.0) == pytest.approx(5e-5)
 
 
+def test_assigned_entropy_coefficient_is_the_one_that_trains(tmp_path):
+    """``model.ent_coef = x`` after construction or load changes the coefficient the losses use (before, an assigned
+    number was kept as the setting while the fixed coefficient's tensor stayed at the old value), and a learned one can
+    be turned on (``"auto_<initial value>"``) and off again."""
+    demos = _pendulum_demos()
+    model = SimplifiedQ(
+        "MlpPolicy", "Pendulum-v1", demos=demos, batch_size=16, learning_starts=0, policy_kwargs=dict(net_arch=[8]), seed=0
+    )
+    assert model.ent_coef == 0.01 and model.log_ent_coef is None and float(model.ent_coef_tensor) == pytest.approx(0.01)
+    model.ent_coef = 1e-3
+    model.learn(200)
+    assert model.ent_coef == 1e-3 and float(model.ent_coef_tensor) == pytest.approx(1e-3)
+    assert model.logger.name_to_value["train/ent_coef"] == pytest.approx(1e-3)
+    model.save(tmp_path / "m.zip")
+    loaded = SimplifiedQ.load(tmp_path / "m.zip", env=model.env)
+    loaded.replay_buffer.add_demos(demos)
+    loaded.learn(2)
+    assert loaded.ent_coef == 1e-3 and float(loaded.ent_coef_tensor) == pytest.approx(1e-3)
+    loaded.ent_coef = "auto_0.1"  # learned from 0.1
+    loaded.learn(200)
+    assert loaded.log_ent_coef is not None and loaded.ent_coef_optimizer is not None
+    learned = float(loaded.log_ent_coef.exp())
+    assert learned != pytest.approx(0.1, abs=1e-6) and learned == pytest.approx(0.1, rel=0.5)  # it moved, from 0.1
+    loaded.ent_coef = 0.02
+    loaded.learn(2)
+    assert loaded.log_ent_coef is None and loaded.ent_coef_optimizer is None
+    assert float(loaded.ent_coef_tensor) == pytest.approx(0.02)
+
+
 @pytest.mark.parametrize(
     "kwargs", [dict(cql_alpha="on"), dict(ntk_coef="autox"), dict(n_steps="three"), dict(use_target_network="yes")]
 )

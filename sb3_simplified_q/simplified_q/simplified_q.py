@@ -441,14 +441,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
             self.target_entropy = -float(np.prod(self.action_space.shape))  # type: ignore[union-attr]
         else:
             self.target_entropy = float(self.target_entropy)
-        if isinstance(self.ent_coef, str) and self.ent_coef.startswith("auto"):
-            init_value = float(self.ent_coef.split("_")[1]) if "_" in self.ent_coef else 1.0
-            if init_value <= 0.0:
-                raise ValueError(f"The initial value of ent_coef must be greater than 0, got {init_value}")
-            self.log_ent_coef = th.log(th.ones(1, device=self.device) * init_value).requires_grad_(True)
-            self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.lr_schedule(1))
-        else:
-            self.ent_coef_tensor = th.tensor(float(self.ent_coef), device=self.device)
+        self._sync_entropy_coefficient()
         if self.cql_target_gap is not None:
             self.log_cql_weight = th.zeros(1, device=self.device, requires_grad=True)
             self.cql_weight_optimizer = th.optim.Adam([self.log_cql_weight], lr=self.cql_weight_lr)
@@ -495,9 +488,7 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
                 print(f"{type(self).__name__}: " + ", ".join(f"{name}={value}" for name, value in resolved.items()))
             for name, value in resolved.items():
                 setattr(self, name, value)
-            if self.ent_coef != current["ent_coef"]:  # "auto" with demos: fixed, its optimiser dropped
-                self.log_ent_coef = self.ent_coef_optimizer = None
-                self.ent_coef_tensor = th.tensor(float(self.ent_coef), device=self.device)
+        self._sync_entropy_coefficient()  # ("auto" with demos: fixed; or a value assigned since)
         self._auto_resolved = dict(resolved)
         if hasattr(self, "online_lr_schedule") and not _same_setting(
             self.online_learning_rate, getattr(self, "_online_lr_from", current["online_learning_rate"])
@@ -507,6 +498,27 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
             self._drop_target_network()  # demos arrived after the model was built: the paper's bootstrap
         if self._buffer_takes_n_steps and hasattr(self.replay_buffer, "add_demos"):
             self.replay_buffer.n_steps = self.n_steps  # returns are computed at sample time
+
+    def _sync_entropy_coefficient(self) -> None:
+        """
+        Make the entropy coefficient the losses use follow ``ent_coef``: learned for ``"auto"`` / ``"auto_<initial
+        value>"`` (a new coefficient and optimiser where it was fixed; a learned one is kept), or fixed at its value
+        (the tensor set to it, a learned coefficient and its optimiser dropped), so that a value assigned after
+        construction or load (``model.ent_coef = 1e-3``) is the one that trains.
+        """
+        if isinstance(self.ent_coef, str) and self.ent_coef.startswith("auto"):
+            if getattr(self, "log_ent_coef", None) is None:
+                init_value = float(self.ent_coef.split("_")[1]) if "_" in self.ent_coef else 1.0
+                if init_value <= 0.0:
+                    raise ValueError(f"The initial value of ent_coef must be greater than 0, got {init_value}")
+                self.log_ent_coef = th.log(th.ones(1, device=self.device) * init_value).requires_grad_(True)
+                self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.lr_schedule(1))
+            return
+        value = float(self.ent_coef)
+        tensor = getattr(self, "ent_coef_tensor", None)
+        if getattr(self, "log_ent_coef", None) is not None or tensor is None or float(tensor) != value:
+            self.log_ent_coef = self.ent_coef_optimizer = None
+            self.ent_coef_tensor = th.tensor(value, device=self.device)
 
     def _drop_target_network(self) -> None:
         """Bootstrap from the online critic from now on (``use_target_network="auto"`` once there are demonstrations)."""
