@@ -5,6 +5,12 @@ Example::
 
     python scripts/evaluate.py --algo simplified_q --model logs/sq_lift.zip --env RobomimicLift-v0 --n 50
     python scripts/evaluate.py --algo bc --model bc_can.zip --env RobomimicCan-v0 --env-kwargs horizon=mh
+    python scripts/evaluate.py --algo simplified_q --model m.zip --env RobomimicCan-v0 --n 0 --diagnostics demos/can.hdf5
+
+``--diagnostics DEMOS`` prints the policy diagnostics of ``policy_diagnostics`` on 1000 state-action pairs of a demo
+file: per action dimension the deterministic action's error and sign agreement, the critic's slope, the BC term's
+force and the spread of the sampled actions (``action_std``, the pre-tanh standard deviation), and Q(data) / Q(pi) /
+Q(uniform); ``--n 0`` skips the rollouts.
 
 Aggregate runs over seeds (run folders with ``summary.json``, sweep folders or results tables): interquartile mean
 (IQM) of the success and P-stop rates with 95% stratified bootstrap confidence intervals, and the probability of
@@ -32,8 +38,10 @@ import gymnasium as gym
 import sb3_simplified_q.envs  # noqa: F401  (registers the envs)
 from sb3_simplified_q import ALGOS
 from sb3_simplified_q.common.aggregation import aggregate_scores, probability_of_improvement
+from sb3_simplified_q.common.diagnostics import policy_diagnostics, sample_state_actions
 from sb3_simplified_q.common.evaluation import evaluate_policy_success
 from sb3_simplified_q.common.results import read_runs, score_matrices
+from sb3_simplified_q.data import load_demos
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from collect_demos import parse_env_kwargs
@@ -44,7 +52,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--algo", choices=sorted(ALGOS), help="Algorithm the model was trained with")
     parser.add_argument("--model", help="Saved model (.zip)")
     parser.add_argument("--env", help="Registered env id, e.g. RobomimicLift-v0")
-    parser.add_argument("--n", type=int, default=50, help="Number of rollouts")
+    parser.add_argument("--n", type=int, default=50, help="Number of rollouts (0: none, with --diagnostics)")
     parser.add_argument("--seed", type=int, default=0, help="Seed of the first rollout (rollout k uses seed + k)")
     parser.add_argument("--stochastic", action="store_true", help="Sample actions instead of the deterministic ones")
     parser.add_argument("--env-kwargs", nargs="*", default=[], metavar="KEY=VALUE", help="Keyword arguments of gym.make")
@@ -53,19 +61,47 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--compare", nargs="*", default=None, metavar="A:B", help="Probability that A improves on B")
     parser.add_argument("--reps", type=int, default=2000, help="Bootstrap resamples of the confidence intervals")
     parser.add_argument("--out", help="JSON file of the aggregate (with --runs)")
+    parser.add_argument("--diagnostics", metavar="DEMOS", help="Print the policy diagnostics on this demo file's pairs")
     args = parser.parse_args(argv)
     if args.runs:
         return aggregate(args)
     if not (args.algo and args.model and args.env):
         parser.error("give --algo, --model and --env (one model), or --runs (aggregate over seeds)")
     env_kwargs = parse_env_kwargs(args.env_kwargs)
-    results = evaluate_model(args.algo, args.model, args.env, env_kwargs, args.n, not args.stochastic, args.seed)
-    print(
-        f"{args.env} {env_kwargs or ''} {args.algo} {args.model}: success rate {results['success_rate']:.1%} "
-        f"over {args.n} rollouts, P-stop rate {results['p_stop_rate']:.1%}, mean return {results['mean_return']:.3f}, "
-        f"mean length {results['mean_length']:.1f}"
-    )
+    if args.n < (0 if args.diagnostics else 1):
+        parser.error(f"--n must be at least {0 if args.diagnostics else 1}, got {args.n}")
+    results: dict[str, Any] = {}
+    if args.n > 0:
+        results = evaluate_model(args.algo, args.model, args.env, env_kwargs, args.n, not args.stochastic, args.seed)
+        print(
+            f"{args.env} {env_kwargs or ''} {args.algo} {args.model}: success rate {results['success_rate']:.1%} "
+            f"over {args.n} rollouts, P-stop rate {results['p_stop_rate']:.1%}, mean return {results['mean_return']:.3f}, "
+            f"mean length {results['mean_length']:.1f}"
+        )
+    if args.diagnostics:
+        results["diagnostics"] = demo_diagnostics(args.algo, args.model, args.env, env_kwargs, args.diagnostics)
+        print(f"{args.model} on {args.diagnostics}:")
+        for key, value in results["diagnostics"].items():
+            text = " ".join(f"{v:.4g}" for v in value) if hasattr(value, "__len__") else f"{value:.4g}"
+            print(f"  {key}: {text}")
     return results
+
+
+def demo_diagnostics(
+    algo: str, model_path: str, env_id: str, env_kwargs: dict[str, Any], demos: str, n: int = 1000, seed: int = 0
+) -> dict[str, Any]:
+    """
+    Load a saved model with its env, put a demo file into its (empty) demo store and return ``policy_diagnostics`` on
+    ``n`` of its state-action pairs (drawn with ``seed``).
+    """
+    env = gym.make(env_id, **env_kwargs)
+    try:
+        model = ALGOS[algo].load(model_path, env=env, device="cpu")
+        model.replay_buffer.add_demos(load_demos(demos), source=demos)
+        observations, actions = sample_state_actions(model.replay_buffer, n=n, seed=seed, offline=True)
+        return policy_diagnostics(model, observations, actions)
+    finally:
+        env.close()
 
 
 def evaluate_model(

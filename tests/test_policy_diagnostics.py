@@ -76,6 +76,24 @@ def test_policy_diagnostics_by_hand():
     assert out["ent_coef"] == pytest.approx(0.25)
 
 
+class GaussianActor(FixedActor):
+    """The same mode, with a pre-tanh Gaussian whose log std is the observation's third entry in x, -1 in y."""
+
+    def get_action_dist_params(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor, dict]:
+        log_std = th.stack([obs[:, 2], -th.ones(len(obs))], dim=-1)
+        return th.atanh(obs[:, :2].clamp(-0.99, 0.99)), log_std, {}
+
+
+def test_policy_diagnostics_action_std():
+    obs = th.tensor([[0.1, 0.2, 0.0, 0.0], [0.3, -0.2, np.log(3.0), 0.0]])
+    model = SimpleNamespace(policy=SimpleNamespace(actor=GaussianActor()))
+    out = policy_diagnostics(model, obs, th.zeros(2, 2))
+    np.testing.assert_allclose(out["action_std"], [(1.0 + 3.0) / 2, np.exp(-1.0)], rtol=1e-6)
+    assert "action_std" not in policy_diagnostics(make_model(), obs, th.zeros(2, 2))  # a deterministic actor: none
+    model.policy.actor.use_sde = True  # gSDE's noise is not a per-state std: none
+    assert "action_std" not in policy_diagnostics(model, obs, th.zeros(2, 2))
+
+
 def test_policy_diagnostics_without_critic():
     model = SimpleNamespace(policy=SimpleNamespace(actor=FixedActor()))
     out = policy_diagnostics(model, th.zeros(2, 4), th.ones(2, 2))

@@ -14,8 +14,9 @@ import torch as th
 
 from sb3_simplified_q import SimplifiedQ
 from sb3_simplified_q.common.callbacks import EPISODE_LOG_FIELDS
+from sb3_simplified_q.common.diagnostics import policy_diagnostics, sample_state_actions
 from sb3_simplified_q.common.results import read_runs, write_summary, write_table
-from sb3_simplified_q.data.datasets import load_robomimic_hdf5, record_episodes
+from sb3_simplified_q.data.datasets import load_robomimic_hdf5, record_episodes, write_robomimic_hdf5
 from sb3_simplified_q.envs import ensure_demos
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -109,6 +110,19 @@ def test_evaluate_one_model_and_plot_diagnostics(tmp_path):
         ["--algo", "simplified_q", "--model", str(tmp_path / "online.zip"), "--env", "Pendulum-v1", "--n", "2"]
     )
     assert results["n_episodes"] == 2 and results["success_rate"] == 0.0
+    # --diagnostics: the policy diagnostics on a demo file's pairs, those of policy_diagnostics on the same pairs
+    write_robomimic_hdf5(tmp_path / "demos.hdf5", demos)
+    argv = ["--algo", "simplified_q", "--model", str(tmp_path / "online.zip"), "--env", "Pendulum-v1"]
+    diag = load_script("evaluate").main([*argv, "--n", "0", "--diagnostics", str(tmp_path / "demos.hdf5")])["diagnostics"]
+    assert "n_episodes" not in diag and len(diag["action_std"]) == 1 and diag["action_std"][0] > 0
+    fresh = SimplifiedQ.load(tmp_path / "online.zip", env=env, device="cpu")
+    fresh.replay_buffer.add_demos(load_robomimic_hdf5(tmp_path / "demos.hdf5"))
+    expected = policy_diagnostics(fresh, *sample_state_actions(fresh.replay_buffer, n=1000, seed=0, offline=True))
+    for key in ("action_error", "action_std", "grad_magnitude"):
+        np.testing.assert_allclose(diag[key], expected[key], rtol=1e-5)
+    assert diag["q_data"] == pytest.approx(expected["q_data"], rel=1e-5)
+    with pytest.raises(SystemExit):  # no rollouts and nothing else to do
+        load_script("evaluate").main([*argv, "--n", "0"])
 
     models = [f"after offline={tmp_path / 'offline.zip'}", f"after online={tmp_path / 'online.zip'}"]
     argv = ["--models", *models, "--replay-buffer", str(tmp_path / "buffer.pkl"), "--n-pairs", "32", "--out", str(tmp_path)]

@@ -165,6 +165,9 @@ def policy_diagnostics(model: Any, observations: Any, actions: th.Tensor, n_unif
       sign (for a binary command such as a gripper: how often the policy gives the demo's command);
     - ``q_data``, ``q_pi``, ``q_uniform``: mean ensemble-minimum Q of the data actions, of ``pi(s)`` and of
       ``n_uniform`` uniform actions per state;
+    - ``action_std`` (actors with a squashed Gaussian, ``get_action_dist_params``, without gSDE): per dimension, the
+      mean standard deviation of the pre-tanh Gaussian, how far the sampled actions (exploration, the training
+      attempts) spread around the deterministic ``pi(s)`` that the evaluations use;
     - ``ent_coef``: the current entropy coefficient (when the model has one);
     - ``cql_weight``: the CQL Lagrange multiplier (models with ``cql_target_gap``).
 
@@ -182,6 +185,10 @@ def policy_diagnostics(model: Any, observations: Any, actions: th.Tensor, n_unif
         "action_error": ((policy_actions - actions) ** 2).mean(dim=0).cpu().numpy(),
         "sign_agreement": (th.sign(policy_actions) == th.sign(actions)).float().mean(dim=0).cpu().numpy(),
     }
+    if hasattr(actor, "get_action_dist_params") and not getattr(actor, "use_sde", False):
+        with _eval_mode(actor), th.no_grad():
+            log_std = actor.get_action_dist_params(observations)[1]
+        result["action_std"] = log_std.float().exp().mean(dim=0).cpu().numpy()
     critic = getattr(model, "critic", None)
     if critic is not None:
         training = critic.training
