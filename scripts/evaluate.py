@@ -10,7 +10,8 @@ Example::
 ``--diagnostics DEMOS`` prints the policy diagnostics of ``policy_diagnostics`` on 1000 state-action pairs of a demo
 file: per action dimension the deterministic action's error and sign agreement, the critic's slope, the BC term's
 force and the spread of the sampled actions (``action_std``, the pre-tanh standard deviation), and Q(data) / Q(pi) /
-Q(uniform); ``--n 0`` skips the rollouts.
+Q(uniform); ``--n 0`` skips the rollouts. ``--select-by-critic K`` acts with the best of K sampled actions and the
+deterministic one by the critic's ensemble minimum (``CriticSelectedPolicy``).
 
 Aggregate runs over seeds (run folders with ``summary.json``, sweep folders or results tables): interquartile mean
 (IQM) of the success and P-stop rates with 95% stratified bootstrap confidence intervals, and the probability of
@@ -34,12 +35,13 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 import gymnasium as gym
+import torch as th
 
 import sb3_simplified_q.envs  # noqa: F401  (registers the envs)
 from sb3_simplified_q import ALGOS
 from sb3_simplified_q.common.aggregation import aggregate_scores, probability_of_improvement
 from sb3_simplified_q.common.diagnostics import policy_diagnostics, sample_state_actions
-from sb3_simplified_q.common.evaluation import evaluate_policy_success
+from sb3_simplified_q.common.evaluation import CriticSelectedPolicy, evaluate_policy_success
 from sb3_simplified_q.common.results import read_runs, score_matrices
 from sb3_simplified_q.data import load_demos
 
@@ -55,6 +57,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--n", type=int, default=50, help="Number of rollouts (0: none, with --diagnostics)")
     parser.add_argument("--seed", type=int, default=0, help="Seed of the first rollout (rollout k uses seed + k)")
     parser.add_argument("--stochastic", action="store_true", help="Sample actions instead of the deterministic ones")
+    parser.add_argument(
+        "--select-by-critic",
+        type=int,
+        default=0,
+        metavar="K",
+        help="Act with the best of K sampled actions and the deterministic one by the critic (CriticSelectedPolicy)",
+    )
     parser.add_argument("--env-kwargs", nargs="*", default=[], metavar="KEY=VALUE", help="Keyword arguments of gym.make")
     parser.add_argument("--runs", nargs="*", default=[], help="Aggregate these runs (folders or results tables)")
     parser.add_argument("--reevaluate", action="store_true", help="Roll out every run's model again (with --runs)")
@@ -72,7 +81,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         parser.error(f"--n must be at least {0 if args.diagnostics else 1}, got {args.n}")
     results: dict[str, Any] = {}
     if args.n > 0:
-        results = evaluate_model(args.algo, args.model, args.env, env_kwargs, args.n, not args.stochastic, args.seed)
+        results = evaluate_model(
+            args.algo, args.model, args.env, env_kwargs, args.n, not args.stochastic, args.seed, args.select_by_critic
+        )
         print(
             f"{args.env} {env_kwargs or ''} {args.algo} {args.model}: success rate {results['success_rate']:.1%} "
             f"over {args.n} rollouts, P-stop rate {results['p_stop_rate']:.1%}, mean return {results['mean_return']:.3f}, "
@@ -105,12 +116,27 @@ def demo_diagnostics(
 
 
 def evaluate_model(
-    algo: str, model_path: str, env_id: str, env_kwargs: dict[str, Any], n: int, deterministic: bool, seed: int
+    algo: str,
+    model_path: str,
+    env_id: str,
+    env_kwargs: dict[str, Any],
+    n: int,
+    deterministic: bool,
+    seed: int,
+    select_by_critic: int = 0,
 ) -> dict[str, Any]:
-    """Load a saved model and roll it out ``n`` times (see ``evaluate_policy_success``)."""
+    """
+    Load a saved model and roll it out ``n`` times (see ``evaluate_policy_success``); with ``select_by_critic`` K > 0
+    it acts with the best of K sampled actions and its deterministic one by the critic (``CriticSelectedPolicy``,
+    torch seeded with ``seed``).
+    """
     model = ALGOS[algo].load(model_path, device="cpu")
     env = gym.make(env_id, **env_kwargs)
     try:
+        if select_by_critic > 0:
+            th.manual_seed(seed)
+            policy = CriticSelectedPolicy(model, n_samples=select_by_critic)
+            return evaluate_policy_success(policy, env, n_episodes=n, seed=seed)
         return evaluate_policy_success(model, env, n_episodes=n, deterministic=deterministic, seed=seed)
     finally:
         env.close()

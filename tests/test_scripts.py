@@ -123,6 +123,8 @@ def test_evaluate_one_model_and_plot_diagnostics(tmp_path):
     assert diag["q_data"] == pytest.approx(expected["q_data"], rel=1e-5)
     with pytest.raises(SystemExit):  # no rollouts and nothing else to do
         load_script("evaluate").main([*argv, "--n", "0"])
+    selected = load_script("evaluate").main([*argv, "--n", "2", "--select-by-critic", "4"])  # CriticSelectedPolicy
+    assert selected["n_episodes"] == 2 and selected["success_rate"] == 0.0
 
     models = [f"after offline={tmp_path / 'offline.zip'}", f"after online={tmp_path / 'online.zip'}"]
     argv = ["--models", *models, "--replay-buffer", str(tmp_path / "buffer.pkl"), "--n-pairs", "32", "--out", str(tmp_path)]

@@ -6,6 +6,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import torch as th
 
 
 def _act_function(model_or_policy: Any, deterministic: bool) -> Any:
@@ -15,6 +16,62 @@ def _act_function(model_or_policy: Any, deterministic: bool) -> Any:
     if callable(model_or_policy):
         return model_or_policy
     raise TypeError(f"Expected an SB3 model or policy (with predict) or a callable obs -> action, got {model_or_policy!r}")
+
+
+def _repeat_batch(obs: Any, n: int) -> Any:
+    """A batch of one observation (tensor or dict of tensors) repeated ``n`` times along the batch dimension."""
+    if isinstance(obs, dict):
+        return {key: _repeat_batch(value, n) for key, value in obs.items()}
+    return obs.expand(n, *obs.shape[1:])
+
+
+class CriticSelectedPolicy:
+    """
+    Act with the best of ``n_samples`` sampled actions by the critic: at each step, draw ``n_samples`` actions from
+    the policy's acting actor (the averaged one when ``actor_ema_tau`` is on), add its deterministic action when
+    ``include_mode``, score them with the ensemble minimum of the critics, ``min_i Q_i(s, a)``, and take the highest
+    (the selection of EMaQ, Ghasemipour et al. 2021, and IDQL, Hansen-Estruch et al. 2023). A callable ``obs ->
+    action`` in the env's units, for ``evaluate_policy_success``. The samples come from torch's global generator.
+
+    :param model: A model of the package with a critic (``SimplifiedQ`` and its baselines; BC has none)
+    :param n_samples: Sampled actions per step (at least 1)
+    :param include_mode: Score the deterministic action too (it is taken when no sample scores higher)
+    """
+
+    def __init__(self, model: Any, n_samples: int = 10, include_mode: bool = True) -> None:
+        if getattr(model, "critic", None) is None or not hasattr(model.critic, "q_and_features"):
+            raise ValueError(f"CriticSelectedPolicy needs a model with a critic of the package, got {type(model).__name__}")
+        if n_samples < 1:
+            raise ValueError(f"n_samples must be at least 1, got {n_samples}")
+        self.model = model
+        self.n_samples = n_samples
+        self.include_mode = include_mode
+
+    def scored_candidates(self, obs: Any) -> tuple[th.Tensor, th.Tensor]:
+        """
+        The candidate actions of one observation and their scores.
+
+        :param obs: One observation as the env gives it
+        :return: Actions in ``[-1, 1]`` (the deterministic one first when ``include_mode``), shape ``(K, action_dim)``,
+            and their ``min_i Q_i(s, a)``, shape ``(K,)``
+        """
+        policy = self.model.policy
+        policy.set_training_mode(False)
+        obs_tensor, _ = policy.obs_to_tensor(obs)
+        with th.no_grad():
+            actor = policy.acting_actor
+            actions = actor(_repeat_batch(obs_tensor, self.n_samples), deterministic=False)
+            if self.include_mode:
+                actions = th.cat([actor(obs_tensor, deterministic=True), actions])
+            critic = self.model.critic
+            embedding = critic.embed(obs_tensor)
+            q_values = critic.q_and_features(embedding.expand(len(actions), -1), actions)[0]
+        return actions.float(), q_values.min(dim=0).values.reshape(-1).float()
+
+    def __call__(self, obs: Any) -> np.ndarray:
+        actions, scores = self.scored_candidates(obs)
+        action = actions[scores.argmax()].cpu().numpy()
+        return self.model.policy.unscale_action(action)
 
 
 def evaluate_policy_success(
