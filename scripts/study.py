@@ -182,14 +182,8 @@ def stochastic_evaluation(model: Any, env: gym.Env, n_episodes: int, seed: int) 
     :param seed: Seed of the first attempt (``evaluate_policy_success``)
     :return: ``success_stochastic`` and ``p_stop_stochastic``
     """
-    cpu_state = th.random.get_rng_state()
-    cuda_states = th.cuda.get_rng_state_all() if th.cuda.is_available() else None
-    try:
+    with th.random.fork_rng():  # (the CPU's and every visible CUDA device's states, put back on exit)
         result = evaluate_policy_success(model, env, n_episodes=n_episodes, deterministic=False, seed=seed)
-    finally:
-        th.random.set_rng_state(cpu_state)
-        if cuda_states is not None:
-            th.cuda.set_rng_state_all(cuda_states)
     return {"success_stochastic": result["success_rate"], "p_stop_stochastic": result["p_stop_rate"]}
 
 

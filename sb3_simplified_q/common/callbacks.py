@@ -27,7 +27,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from tqdm.auto import tqdm
 
 from sb3_simplified_q.common.diagnostics import critic_diagnostics, policy_diagnostics, sample_state_actions
-from sb3_simplified_q.common.results import write_text_atomic
+from sb3_simplified_q.common.results import atomic_path, write_text_atomic
 
 #: Columns of the episode log written by ``EpisodeLogCallback``
 EPISODE_LOG_FIELDS = ("episode", "timesteps", "success", "p_stop", "return", "length", "time")
@@ -491,15 +491,13 @@ class AtomicCheckpointCallback(BaseCallback):
 
 def save_model_atomic(model: BaseAlgorithm, path: str) -> None:
     """
-    ``model.save(path)`` atomically: to a temporary file in the same folder, then ``os.replace``.
+    ``model.save(path)`` atomically: to a temporary file in the same folder, then renamed (``atomic_path``).
 
     :param model: The model
     :param path: The ``.zip`` to write
     """
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), prefix=".model.", suffix=".zip")
-    os.close(fd)
-    model.save(tmp)
-    os.replace(tmp, path)
+    with atomic_path(path, prefix=".model.", suffix=".zip") as tmp:  # (SB3 would add ".zip" to a name without it)
+        model.save(tmp)
 
 
 def algo_name(model: BaseAlgorithm) -> str:

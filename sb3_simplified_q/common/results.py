@@ -12,6 +12,8 @@ import json
 import os
 import tempfile
 from collections import defaultdict
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -36,27 +38,41 @@ TABLE_FIELDS = (
 _NUMERIC = {"seed": int, "success_rate": float, "p_stop_rate": float, "mean_return": float, "eval_episodes": int}
 
 
+@contextmanager
+def atomic_path(path: str, prefix: str | None = None, suffix: str = "") -> Iterator[str]:
+    """
+    A temporary file beside ``path`` for the block to write; renamed onto ``path`` when the block ends, removed when
+    it raises, so the file on disk is always whole (the folder is created when missing).
+
+    :param path: The file
+    :param prefix: Prefix of the temporary file's name (default ``.<name>.``)
+    :param suffix: Suffix of the temporary file's name (e.g. ``.zip`` for a writer that adds a missing one)
+    :return: The temporary file's path, to write
+    """
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=prefix or f".{os.path.basename(path)}.", suffix=suffix)
+    os.close(fd)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
 def write_text_atomic(path: str, text: str) -> None:
     """
     Write ``text`` to ``path`` so that the file on disk is always whole: a temporary file beside it, flushed to the
-    disk, renamed into place (the folder is created when missing).
+    disk, renamed into place (``atomic_path``; the folder is created when missing).
 
     :param path: The file
     :param text: Its new content (newlines written as they are)
     """
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{os.path.basename(path)}.")
-    try:
-        with os.fdopen(fd, "w", newline="") as file:
-            file.write(text)
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as file:
+        file.write(text)
+        file.flush()
+        os.fsync(file.fileno())
 
 
 def write_summary(run_dir: str, summary: dict[str, Any]) -> str:

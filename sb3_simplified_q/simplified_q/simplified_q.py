@@ -514,11 +514,11 @@ class SimplifiedQ(AsyncLearningMixin, OfflinePhaseMixin, OffPolicyAlgorithm):
                 self.log_ent_coef = th.log(th.ones(1, device=self.device) * init_value).requires_grad_(True)
                 self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.lr_schedule(1))
             return
-        value = float(self.ent_coef)
+        value = th.tensor(float(self.ent_coef), device=self.device)
         tensor = getattr(self, "ent_coef_tensor", None)
-        if getattr(self, "log_ent_coef", None) is not None or tensor is None or float(tensor) != value:
-            self.log_ent_coef = self.ent_coef_optimizer = None
-            self.ent_coef_tensor = th.tensor(value, device=self.device)
+        if getattr(self, "log_ent_coef", None) is not None or tensor is None or not th.equal(tensor, value):
+            self.log_ent_coef = self.ent_coef_optimizer = None  # (compared in the tensor's float32: not remade each learn)
+            self.ent_coef_tensor = value
 
     def _drop_target_network(self) -> None:
         """Bootstrap from the online critic from now on (``use_target_network="auto"`` once there are demonstrations)."""
